@@ -244,6 +244,14 @@ def test_unit_key_decisions() -> None:
     assert unit_value("Service", "ConfigurationDirectory") == "gripd"
 
 
+def test_unit_does_not_restart_a_refused_config_but_restarts_a_missing_bus() -> None:
+    from gripd.errors import ConfigError, GripdError
+
+    prevented = {int(v) for v in unit_value("Service", "RestartPreventExitStatus").split()}
+    assert prevented == {ConfigError.exit_code}
+    assert GripdError.exit_code not in prevented  # driver failed to open: retry
+
+
 def test_unit_watchdog_matches_the_loop_ping_period() -> None:
     """WatchdogSec= leaves room for >= 5 missed 100 ms pings; the helper agrees."""
     timeout_s = seconds(unit_value("Service", "WatchdogSec"))
