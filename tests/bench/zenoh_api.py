@@ -12,11 +12,16 @@ pinned to the last CPU (the I/O process and this client keep off it):
   ``telemetry``, sends ``status`` queries at ``--rate`` per second and, at 20 Hz,
   ``setpoint`` queries whose replies carry the tick that applied them.
 
-Printed: the ``status`` round trip (goal p99 < 1 ms); the command round trip, compared
-with the status round trip plus one tick (goal: not more); the loop's wake-up latency
-p99 and overruns from each run's ``--stats-json`` (goal: loaded no more than 10 % worse,
-no more overruns); telemetry delivered against the daemon's own MCAP recording (goal
-100 % of the ticks while subscribed).
+* **floor** (like light, at ``--rate``): not gripd but a bare Zenoh queryable in its own
+  process, with the daemon's session config (same auth and access control), replying a
+  fixed payload of a status reply's size: the same-run reference for what Zenoh and this
+  host give at best.
+
+Printed: the ``status`` round trip (goal p99 < 1 ms) next to the floor; the command
+round trip, compared with the status round trip plus one tick (goal: not more); the
+loop's wake-up latency p99 and overruns from each run's ``--stats-json`` (goal: loaded
+no more than 10 % worse, no more overruns); telemetry delivered against the daemon's
+own MCAP recording (goal 100 % of the ticks while subscribed).
 """
 
 from __future__ import annotations
@@ -71,6 +76,49 @@ def _start(duration_s: float, tmp: Path, name: str) -> tuple[subprocess.Popen[st
     return proc, endpoint, out
 
 
+def serve_floor(endpoint: str, reply_bytes: int) -> int:
+    """The reference: a bare queryable on gripd's session config, one fixed reply."""
+    import zenoh
+
+    from gripd import config
+    from gripd.api.protocol import JSON_ENCODING
+    from gripd.api.zconfig import server_config
+
+    cfg = config.load(REPO / "configs/sim.yaml", [f"api.listen=[{endpoint}]", f"rig.name={RIG}"])
+    conf = zenoh.Config.from_json5(json.dumps(server_config(cfg.api)))
+    key = Keys(RIG).cmd("status")
+    body = json.dumps({"ok": True, "pad": "x" * max(0, reply_bytes - 20)}).encode()
+
+    def on_query(query: Any) -> None:
+        query.reply(key, body, encoding=JSON_ENCODING)
+        query.drop()
+
+    with zenoh.open(conf) as session:
+        # kept referenced: a dropped declaration is undeclared
+        queryable = session.declare_queryable(key, on_query)
+        token = session.liveliness().declare_token(Keys(RIG).alive)
+        print("ready", flush=True)
+        sys.stdin.read()  # until the bench closes our stdin
+        token.undeclare()
+        queryable.undeclare()
+    return 0
+
+
+def floor_run(duration_s: float, rate_hz: float, reply_bytes: int) -> dict[str, Any]:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    cmd = [sys.executable, "-m", "tests.bench.zenoh_api", "--serve-floor", endpoint,
+           "--reply-bytes", str(reply_bytes)]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        c = _client(endpoint)
+        rtt, _, _, _ = _queries(c.session, duration_s, rate_hz, 0.0)
+        c.close()
+    finally:
+        proc.communicate(timeout=30)
+    return {"status_rtt": _pct(rtt), "reply_bytes": reply_bytes}
+
+
 def _client(endpoint: str) -> Client:
     opts = ClientOptions(
         connect=(endpoint,),
@@ -119,14 +167,19 @@ def idle_run(duration_s: float, tmp: Path) -> dict[str, Any]:
 
 def _queries(
     session: Any, duration_s: float, rate_hz: float, setpoints_hz: float
-) -> tuple[list[float], list[float], float]:
-    """``status`` at ``rate_hz`` (``setpoint`` instead at ``setpoints_hz``): round trips."""
+) -> tuple[list[float], list[float], float, int]:
+    """``status`` at ``rate_hz`` (``setpoint`` instead at ``setpoints_hz``).
+
+    Returns the status and command round trips, the wall time and the size of the
+    last status reply.
+    """
     status_key = Keys(RIG).cmd("status")
     setpoint_key = Keys(RIG).cmd("setpoint")
     payload = json.dumps({"arm_position_rad": 0.0}).encode()
     every = max(1, round(rate_hz / setpoints_hz)) if setpoints_hz else 0
     status_rtt: list[float] = []
     command_rtt: list[float] = []
+    sizes = {False: 0, True: 0}  # reply bytes of the last status / command
     period = 1.0 / rate_hz
     t_start = time.perf_counter()
     t_next = t_start
@@ -152,17 +205,19 @@ def _queries(
             )
         )
         dt = time.perf_counter() - t0
-        if rs and rs[0].ok is not None and json.loads(rs[0].ok.payload.to_bytes())["ok"]:
+        body = rs[0].ok.payload.to_bytes() if rs and rs[0].ok is not None else b""
+        if body and json.loads(body)["ok"]:
+            sizes[command] = len(body)
             # a command's reply comes once the control thread applied it (it names the tick)
             (command_rtt if command else status_rtt).append(dt)
-    return status_rtt, command_rtt, time.perf_counter() - t_start
+    return status_rtt, command_rtt, time.perf_counter() - t_start, sizes[False]
 
 
 def light_run(duration_s: float, tmp: Path) -> dict[str, Any]:
     """``status`` at 100 queries/s and nothing else."""
     proc, endpoint, out = _start(duration_s + 6.0, tmp, "light")
     c = _client(endpoint)
-    status_rtt, _, _ = _queries(c.session, duration_s, 100.0, 0.0)
+    status_rtt, _, _, _ = _queries(c.session, duration_s, 100.0, 0.0)
     c.close()
     _finish(proc, out)
     return {"status_rtt": _pct(status_rtt)}
@@ -183,7 +238,7 @@ def loaded_run(duration_s: float, rate_hz: float, tmp: Path) -> dict[str, Any]:
             dropped[0] = head.dropped
 
     sub = c.subscribe(Keys(RIG).telemetry, on_telemetry)
-    status_rtt, command_rtt, wall = _queries(c.session, duration_s, rate_hz, 20.0)
+    status_rtt, command_rtt, wall, status_bytes = _queries(c.session, duration_s, rate_hz, 20.0)
     time.sleep(0.5)  # the last batches in flight
     del sub
     c.close()
@@ -197,6 +252,7 @@ def loaded_run(duration_s: float, rate_hz: float, tmp: Path) -> dict[str, Any]:
         "stats": stats,
         "queries_per_s": (len(status_rtt) + len(command_rtt)) / wall,
         "status_rtt": _pct(status_rtt),
+        "status_bytes": status_bytes,
         "command_rtt": _pct(command_rtt),
         "telemetry": {
             "window_ticks": len(expected),
@@ -227,7 +283,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per run")
     ap.add_argument("--rate", type=float, default=1000.0, help="queries per second when loaded")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--serve-floor", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    ap.add_argument("--reply-bytes", type=int, default=1500, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.serve_floor:
+        return serve_floor(args.serve_floor, args.reply_bytes)
     # this client keeps off the control thread's CPU, like the daemon's I/O process
     others = set(CPUS) - {CONTROL_CPU}
     if others:
@@ -241,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         light = light_run(min(10.0, args.duration / 3), Path(tmp))
         idle = idle_run(args.duration, Path(tmp))
         loaded = loaded_run(args.duration, args.rate, Path(tmp))
+        floor = floor_run(min(20.0, args.duration / 3), args.rate, loaded["status_bytes"])
     li, ll = _loop(idle["stats"]), _loop(loaded["stats"])
     s, cmd, tel = loaded["status_rtt"], loaded["command_rtt"], loaded["telemetry"]
     tick_ms = 2.0
@@ -257,6 +318,12 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"  p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms  max {s['max_ms']:.1f} ms"
         f"   (goal p99 < 1 ms: {'met' if s['p99_ms'] < 1.0 else 'NOT met'})"
+    )
+    fl = floor["status_rtt"]
+    print(
+        f"  floor: a bare Zenoh queryable, same session config, {floor['reply_bytes']} B reply "
+        f"({fl['n']}): p50 {fl['p50_ms']:.3f} ms  p99 {fl['p99_ms']:.3f} ms  "
+        f"max {fl['max_ms']:.1f} ms  (gripd/floor p99 {s['p99_ms'] / fl['p99_ms']:.2f})"
     )
     met = cmd["p50_ms"] <= s["p50_ms"] + tick_ms and cmd["p99_ms"] <= s["p99_ms"] + tick_ms
     print(f"command (setpoint) round trip until the reply of the applied tick ({cmd['n']}):")
@@ -287,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         result = {
             "light": light,
+            "floor": floor,
             "idle": {"loop": li},
             "loaded": {**loaded, "loop": ll},
             "wake_p99_ratio": ratio,
