@@ -186,17 +186,23 @@ class IoWorker:
         except BlockingIOError:
             pass
 
-    def _pump(self) -> None:
-        # replies first: a client is waiting on each (the API holds its query until then)
+    def _deliver_replies(self) -> None:
         while True:
             raw = self.ch.replies.pop()
             if raw is None:
-                break
+                return
             msg = json.loads(raw)
             with self._lock:
                 fut = self._futures.pop(int(msg["id"]), None)
             if fut is not None and not fut.done():
                 fut.set_result(msg["reply"])
+
+    def _pump(self) -> None:
+        # replies first, and again between the longer steps: a client is waiting on
+        # each (the API holds its query until then), and a reply the control thread
+        # wrote while this pump records would otherwise wait for the whole pump
+        deliver = self._deliver_replies
+        deliver()
         rows, self._since, lost = self.ch.ticks.read_since(self._since)
         st = self.state
         if lost:
@@ -204,12 +210,15 @@ class IoWorker:
         if len(rows):
             st.rows_seen += len(rows)
             self._mirror(rows)
+            deliver()
             if self._recorder is not None:
                 self._recorder.add_rows(rows)
+                deliver()
             if self._cycle is not None:
                 self._cycle.append(rows)
             for fn in self.on_rows:
                 fn(rows)
+            deliver()
         while True:
             raw = self.ch.events.pop()
             if raw is None:
@@ -375,7 +384,8 @@ def io_process_main(spec: IoSpec) -> None:
     _stay_out_of_the_way(spec)
     # Zenoh's callback threads must not wait 5 ms (the default) for the GIL while the
     # worker thread records: a short switch interval keeps query replies prompt
-    sys.setswitchinterval(2e-4)
+    # (50 µs: measured against 200 µs, status p99 1.2-1.4 ms vs 1.4-1.6 ms)
+    sys.setswitchinterval(5e-5)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(SystemExit(0)))
     shared = SharedChannels(spec.layout, spec.shm.detach())
     fd = spec.wake.fileno()
