@@ -143,7 +143,6 @@ def _finish(proc: subprocess.Popen[str], out: Path) -> dict[str, Any]:
     _, err = proc.communicate(timeout=120)
     if proc.returncode != 0:
         raise RuntimeError(f"gripd run failed ({proc.returncode}): {err[-2000:]}")
-    print(err[-300:], file=sys.stderr)
     stats: dict[str, Any] = json.loads((out / "stats.json").read_text())
     return stats
 
