@@ -23,6 +23,7 @@ BENCHES: list[tuple[str, list[str], list[str]]] = [
     ("tests.bench.sim_rtf", ["--runs", "5"], ["--runs", "2"]),
     ("tests.bench.robustness", [], []),
     ("tests.bench.loop_latency", ["--duration", "60"], ["--duration", "10"]),
+    ("tests.bench.shutdown", ["--runs", "10"], ["--runs", "3"]),
     ("tests.bench.zenoh_api", ["--duration", "60"], ["--duration", "10"]),
     ("tests.bench.can_roundtrip", [], ["--quick"]),
 ]
