@@ -86,6 +86,11 @@ class ControllerConfig(_Section):
     coupling_compensation: bool = True
     #: add the flatness-based nominal input x* (24) to the feedback
     feedforward: bool = True
+    #: a tick without a fresh encoder reading (a lost frame; staleness faults after
+    #: safety.stale_ticks): ``predict`` feeds the arm controller the position
+    #: extrapolated at the last measured velocity, ``hold`` the last reading (which
+    #: the high-gain arm loop answers with a kick of several volts)
+    arm_missed_reading: Literal["predict", "hold"] = "predict"
     pid: PidConfig = PidConfig()
 
 

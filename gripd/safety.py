@@ -184,6 +184,10 @@ class SafetyMonitor:
             return "torque_limit", f"finger torque {tq:+.4f} N·m (max {self.torque_max:g})"
         return None
 
+    def predicted_position_rad(self, tick: int) -> float:
+        """The arm position at ``tick`` extrapolated from the last fresh reading."""
+        return self._last_pos + self.velocity_rad_s * (tick - self._last_tick) * self.period_s
+
     def cause_present(self, code: str, m: Measurement) -> bool:
         """Whether the cause of ``code`` still shows in the latest measurement."""
         if code not in SENSOR_FAULTS:

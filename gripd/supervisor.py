@@ -101,6 +101,7 @@ class Supervisor:
         self.core = ControlCore(cfg)
         self.safety = SafetyMonitor(cfg)
         self._check = self.safety.check
+        self._predict_missed = cfg.controller.arm_missed_reading == "predict"
         self._deadman_s = cfg.safety.deadman_s
         self.faults = FaultRegistry()
         self.mode = Mode.UNCONFIGURED
@@ -189,6 +190,14 @@ class Supervisor:
             self.fault("driver_io", f"read failed: {exc}")
         self.last_meas = m
         problem = self._check(m, tick_index)
+        theta = m.arm_position_rad
+        if not m.arm_fresh and self._predict_missed:
+            # a lost reading: the last one is a tick (or more) behind the arm, and the
+            # arm loop's high gain would turn that into a kick; extrapolate instead (the
+            # recording shows this estimate, with the ARM_FRESH flag clear)
+            guess = self.safety.predicted_position_rad(tick_index)
+            if guess == guess:  # NaN before the first reading
+                theta = guess
         mode = self.mode
         if mode is _UNCONFIGURED:
             self._good_ticks = 0 if problem else self._good_ticks + 1
@@ -199,7 +208,6 @@ class Supervisor:
         core = self.core
         cmd = self._cmd
         if self.mode is _ACTIVE:
-            theta = m.arm_position_rad
             gamma = m.finger_torque_nm
             seq = self.sequence
             if seq is not None:
@@ -256,7 +264,7 @@ class Supervisor:
                 tick_index,
                 t,
                 core.arm_ref.value,
-                m.arm_position_rad,
+                theta,
                 core.arm_desired_v,
                 cmd.arm_voltage_v,
                 core.torque_ref.value,

@@ -19,8 +19,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from gripd import config
 from gripd.recording import CONFIG_TOPIC, EVENTS_TOPIC, TICKS_TOPIC, read_recording
-from gripd.ring import TICK_FIELDS
+from gripd.ring import TICK_FIELDS, Flags
+from gripd.simulate import run_simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 GRIPD = [str(Path(sys.executable).with_name("gripd"))]
@@ -340,3 +342,22 @@ def test_double_friction_cannot_break_the_finger_free_at_0_14_v() -> None:
     assert s["released"] is True
     assert s["torque_rms_error_rel"] <= 0.02
     assert s["arm_max_abs_error_rad"] <= 1e-3
+
+
+def test_a_lost_encoder_reading_is_bridged_without_a_kick() -> None:
+    """1 % of the readings lost: extrapolating keeps the nominal figures; holding kicks."""
+    figures = {}
+    for mode in ("predict", "hold"):
+        cfg = config.load(
+            PAPER,
+            ["driver.faults.drop_probability=0.01", f"controller.arm_missed_reading={mode}"],
+        )
+        res = run_simulation(cfg)
+        assert res.summary["released"], mode
+        lost = np.count_nonzero((res.rows["flags"] & int(Flags.ARM_FRESH)) == 0)
+        assert lost > 50, (mode, lost)  # the knob really dropped readings
+        figures[mode] = res.summary
+    good, bad = figures["predict"], figures["hold"]
+    assert good["arm_max_abs_error_rad"] <= 1e-3
+    assert good["arm_max_abs_voltage_v"] < 1.2  # nominal: 0.87 V
+    assert bad["arm_max_abs_voltage_v"] > 2.0  # the kick this avoids

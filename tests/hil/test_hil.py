@@ -325,10 +325,12 @@ def compare(got: dict[str, Any], ref: dict[str, Any], *, lossy: bool) -> list[st
       shifts the phase of the bridge noise: over 50 offsets the torque rms error
       spans 0.164-0.192 % (simulate: 0.184 %), the overshoot 0.46-0.95 % (0.53 %),
       the impact moves by one tick;
-    * a lost reading leaves the controller one tick behind and the recorded error
-      shows that tick's motion: with 1 % loss (6 seeds) the arm's max error grows up
-      to 3.5x, its rms up to 2.4x; torque rms +-0.02 %, overshoot +-0.3 %, the
-      steps by up to 3 ticks.
+    * a lost encoder reading is bridged by extrapolating at the last velocity
+      (controller.arm_missed_reading: predict), which is one count or so off at this
+      cycle's speeds: with 1 % loss (6 seeds, the short cycle) the arm's max error
+      grows up to 1.65x, its rms up to 1.67x, the largest arm voltage by 12 % (holding
+      the last reading instead: 3.4x, 2.1x and a 7.3 V kick); torque rms +-0.02 %,
+      overshoot +-0.3 %, the steps by up to 3 ticks.
 
     Strict (an undisturbed run): the first two; lossy (injected loss, or a run the host
     disturbed, whose disturbed ticks judge() leaves out): all three, with about 1.5x
@@ -345,8 +347,8 @@ def compare(got: dict[str, Any], ref: dict[str, Any], *, lossy: bool) -> list[st
     # a disturbance moves where the arm comes to rest in its stiction, and with it the
     # break-away errors later on: after one a run may come out better, so no lower bound
     ratio = {
-        "arm_max_abs_error_rad": (5.0, 0.0) if lossy else (1.05, 0.95),
-        "arm_rms_error_rad": (3.0, 0.0) if lossy else (1.10, 0.90),
+        "arm_max_abs_error_rad": (2.5, 0.0) if lossy else (1.05, 0.95),
+        "arm_rms_error_rad": (2.5, 0.0) if lossy else (1.10, 0.90),
     }
     for key, (hi, lo) in ratio.items():
         r = got[key] / ref[key]
@@ -444,6 +446,8 @@ def test_one_percent_frame_loss_no_fault_and_the_metrics_hold(
     assert 0.004 * 2 * j.active < dropped < 0.02 * 2 * j.active, (dropped, j.active)
     problems = compare(j.got, j.ref, lossy=True)
     assert not problems, "\n".join([*problems, j.conditions()])
+    # a lost reading is bridged, not answered with a kick (holding it: 7 V here)
+    assert j.got["arm_max_abs_voltage_v"] < 1.5 * j.ref["arm_max_abs_voltage_v"], j.conditions()
 
 
 # --------------------------------------------------------------------------- short scenarios
