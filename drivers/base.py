@@ -56,6 +56,9 @@ class Measurement:
     status: int = 0
     encoder_counts: int = 0
     adc_code: int = 0
+    #: control ticks between the sample and the tick it is read in: > 0 when the loop
+    #: skipped deadlines after polling the boards (the sample is that much older)
+    age_ticks: int = 0
 
 
 @dataclass(slots=True)

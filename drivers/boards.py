@@ -171,6 +171,7 @@ class BoardDriver(Driver, Generic[LinkConfig]):
     def _reset_state(self) -> None:
         """Per-open state and counters (a reopened driver starts from scratch)."""
         self._counter = 0  # SYNC counter of the current tick
+        self._age_ticks = 0  # see skipped()
         self._prev_counter = -1
         self._synced = False  # a SYNC went out since the last write
         self._arm_got = self._finger_got = False
@@ -234,7 +235,13 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         self._tx(SYNC_ID, encode_sync(counter, self._sync_flags))
         self._sync_flags = 0
 
+    def skipped(self, periods: int) -> None:
+        """Deadlines skipped after this tick's SYNC: its samples are that many ticks old."""
+        self._age_ticks = periods
+
     def _read(self, meas: Measurement) -> None:
+        meas.age_ticks = self._age_ticks
+        self._age_ticks = 0
         if not self._synced:
             # the loop did not call sync (sync_lead_s 0?): poll now; the answers come late
             self.sync(self._counter + 1)

@@ -189,12 +189,13 @@ class Supervisor:
             m.arm_fresh = m.finger_fresh = False
             self.fault("driver_io", f"read failed: {exc}")
         self.last_meas = m
-        problem = self._check(m, tick_index)
+        age = m.age_ticks  # > 0: sampled before deadlines the loop skipped
+        problem = self._check(m, tick_index - age if age > 0 else tick_index)
         theta = m.arm_position_rad
-        if not m.arm_fresh and self._predict_missed:
-            # a lost reading: the last one is a tick (or more) behind the arm, and the
-            # arm loop's high gain would turn that into a kick; extrapolate instead (the
-            # recording shows this estimate, with the ARM_FRESH flag clear)
+        if (age > 0 or not m.arm_fresh) and self._predict_missed:
+            # a lost (or old) reading is a tick or more behind the arm, and the arm
+            # loop's high gain would turn that into a kick; extrapolate to this tick
+            # instead (the recording shows the estimate; ARM_FRESH says which it is)
             guess = self.safety.predicted_position_rad(tick_index)
             if guess == guess:  # NaN before the first reading
                 theta = guess

@@ -462,3 +462,20 @@ def test_paper_cycle_over_the_wire_in_lockstep_matches_simulate(backend: str) ->
         health = driver.health()
     assert health["missed"] == {"arm": 0, "finger": 0}
     assert_close_to_simulation(got, ref)
+
+
+@pytest.mark.parametrize("mode", ["predict", "hold"])
+def test_deadlines_skipped_after_the_sync_do_not_kick_the_arm(mode: str) -> None:
+    """The HIL failure of 2026-12-13: the VM stalled 110 ms mid-motion, the loop skipped
+    6 deadlines after its SYNC, and gripd compared that old sample with the reference
+    6 ticks on: 8 V, then an apparent 5.8 rad/s and a velocity fault.  The sample's age
+    now goes to the safety checks (ticks between readings) and, with ``predict``, the
+    position is extrapolated to the tick; ``hold`` still counts the age right."""
+    cfg_sets = (f"controller.arm_missed_reading={mode}",)
+    with can_pair(*cfg_sets, base=PAPER_YAML) as (driver, peer):
+        # mid-move (the arm at ~0.2 rad/s), twice, one of them long
+        got = run_cycle(driver, peer, driver.cfg, skips={1500: 6, 2600: 1})
+    assert got["completed"] and not got["faults"], got["faults"]
+    if mode == "predict":
+        assert got["arm_max_abs_voltage_v"] < 1.5  # nominal 0.87 V
+        assert got["arm_max_abs_error_rad"] < 1e-3

@@ -267,12 +267,21 @@ def sim_pair(*overrides: str) -> Iterator[tuple[SimDriver, SimPeer]]:
         driver.close()
 
 
-def run_cycle(driver: Driver, peer: Peer, cfg: Config, *, idle_ticks: int = 0) -> dict[str, Any]:
+def run_cycle(
+    driver: Driver,
+    peer: Peer,
+    cfg: Config,
+    *,
+    idle_ticks: int = 0,
+    skips: dict[int, int] | None = None,
+) -> dict[str, Any]:
     """The grasp-and-move cycle through ``driver``, tick by tick, as `gripd simulate` runs it.
 
     The peer is in lock-step, so this is virtual time over the real wire code: the
     same ticks, verify phase and command timing as :func:`gripd.simulate.run_simulation`
     (plus ``idle_ticks`` of standing still first, as a daemon has before its cycle).
+    ``skips`` {tick: n}: after that tick's SYNC the loop overslept n deadlines, as the
+    real-time loop does on a stalled host (the tick runs as tick + n).
     Returns :func:`cycle_figures`.
     """
     period = cfg.rig.period_s
@@ -291,10 +300,15 @@ def run_cycle(driver: Driver, peer: Peer, cfg: Config, *, idle_ticks: int = 0) -
     )
     driver.open()
     started = False
-    for i in range(n):
-        k = first + i
+    k = first - 1
+    for _ in range(n):
+        k += 1
         if isinstance(peer, EmulatorPeer):
             peer.exchange(driver, k)  # SYNC and its answers in; the tick reads them again
+        missed = (skips or {}).get(k, 0)
+        if missed:
+            driver.skipped(missed)
+            k += missed
         sup.tick(k)
         if not started and sup.mode is Mode.INACTIVE and k >= -1:
             started = True
