@@ -31,6 +31,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from tests.bench.common import write_json
 from tests.bench.cyclictest import CyclictestResult, ensure_cyclictest, run_cyclictest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -172,9 +173,7 @@ def main(argv: list[str] | None = None) -> int:
             side_by_side(td, 80, io="thread"),
         )
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2, default=str) + "\n")
+    write_json(args.json, out)
     return 0
 
 

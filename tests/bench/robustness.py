@@ -28,7 +28,6 @@ which are printed after the table and left out of the file.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -40,6 +39,7 @@ from typing import Any
 from gripd.config import Config, load
 from gripd.sim.rig import finger_physics
 from gripd.simulate import run_simulation
+from tests.bench.common import write_json
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "paper.yaml"
@@ -201,9 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.update is not None:
         update(args.update, md)
         print(f"table written to {args.update}")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(_jsonable(results), indent=2) + "\n", encoding="utf-8")
+    write_json(args.json, _jsonable(results))
     # the study's verdict: every case completes except friction ×2 at the paper's voltages
     expected_faults = {("friction ×2", "gpi"), ("friction ×2", "pid")}
     bad = [

@@ -26,13 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from tests.bench.common import free_port, write_json
+
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def one_run(tmp: Path, i: int) -> dict[str, Any]:
@@ -43,7 +39,7 @@ def one_run(tmp: Path, i: int) -> dict[str, Any]:
     cmd = [
         sys.executable, "-m", "gripd.cli", "run", "--config", str(REPO / "configs/sim.yaml"),
         "--cycle", "--out", str(tmp / f"out-{i}"), "--stats-json", str(stats), "--no-status",
-        "--set", f"api.listen=[tcp/127.0.0.1:{_free_port()}]",
+        "--set", f"api.listen=[tcp/127.0.0.1:{free_port()}]",
     ]  # fmt: skip
     env = dict(os.environ, NOTIFY_SOCKET=str(notify))
     proc = subprocess.Popen(
@@ -116,9 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         f"  last voltages written all zero: {zero}; I/O process closed cleanly: {clean}; "
         f"exit within 100 ms: {'met' if worst < 100 else 'NOT met'} (worst {worst:.0f} ms)"
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    write_json(args.json, out)
     return 0
 
 

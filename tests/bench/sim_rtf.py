@@ -17,7 +17,6 @@ slow run with a fast reference is the code.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
@@ -28,6 +27,7 @@ from pathlib import Path
 
 from gripd import config
 from gripd.simulate import run_simulation, write_outputs
+from tests.bench.common import write_json
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -93,9 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         f"  median {r['median_loop']:.0f}x loop, {r['median_with_recording']:.0f}x with "
         f"recording (goal >= 200x): {'met' if ok else 'NOT met'}"
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(r, indent=2) + "\n")
+    write_json(args.json, r)
     return 0
 
 

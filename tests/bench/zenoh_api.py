@@ -45,6 +45,7 @@ from gripd.api.protocol import Keys
 from gripd.api.zconfig import ClientOptions, read_password
 from gripd.errors import ApiError
 from gripd.recording import read_recording
+from tests.bench.common import free_port, write_json
 
 REPO = Path(__file__).resolve().parents[2]
 CPUS = sorted(os.sched_getaffinity(0))
@@ -52,16 +53,8 @@ CONTROL_CPU = CPUS[-1]
 RIG = "bench"
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _start(duration_s: float, tmp: Path, name: str) -> tuple[subprocess.Popen[str], str, Path]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / name
     cmd = [
         sys.executable, "-m", "gripd.cli", "run", "--config", str(REPO / "configs/sim.yaml"),
@@ -105,7 +98,7 @@ def serve_floor(endpoint: str, reply_bytes: int) -> int:
 
 
 def floor_run(duration_s: float, rate_hz: float, reply_bytes: int) -> dict[str, Any]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "tests.bench.zenoh_api", "--serve-floor", endpoint,
            "--reply-bytes", str(reply_bytes)]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -351,7 +344,6 @@ def main(argv: list[str] | None = None) -> int:
         f"daemon-side dropped {tel['dropped_by_daemon']}"
     )
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         result = {
             "light": light,
             "floor": floor,
@@ -360,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
             "wake_p99_ratio": ratio,
         }
         result["loaded"].pop("stats", None)
-        args.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        write_json(args.json, result)
     return 0
 
 
