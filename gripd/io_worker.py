@@ -384,7 +384,8 @@ def io_process_main(spec: IoSpec) -> None:
     _stay_out_of_the_way(spec)
     # Zenoh's callback threads must not wait 5 ms (the default) for the GIL while the
     # worker thread records: a short switch interval keeps query replies prompt
-    # (50 µs: measured against 200 µs, status p99 1.2-1.4 ms vs 1.4-1.6 ms)
+    # (50 µs: status p99 1.2-1.5 ms against 1.4-1.6 ms at 200 µs, inside this VM's
+    # run-to-run noise; no cost seen on the loop)
     sys.setswitchinterval(5e-5)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(SystemExit(0)))
     shared = SharedChannels(spec.layout, spec.shm.detach())
