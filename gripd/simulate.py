@@ -22,6 +22,7 @@ import numpy as np
 
 from gripd.commands import Request
 from gripd.config import Config, dump
+from gripd.drivers.base import Driver
 from gripd.drivers.sim import SimDriver
 from gripd.errors import OutputError
 from gripd.loop import ControlLoop
@@ -57,18 +58,12 @@ def prepare_out_dir(out: str | os.PathLike[str]) -> Path:
     return path
 
 
-def run_simulation(
-    cfg: Config,
-    progress: Callable[[int, int], None] | None = None,
-) -> SimulationResult:
-    """Run the grasp-and-move cycle until DONE, a fault, or ``sequence.end_s``."""
-    period = cfg.rig.period_s
-    n_ticks = round(cfg.sequence.end_s / period) + 1
-    driver = SimDriver(cfg)
-    driver.open()
-    ring = TickRing.in_memory(n_ticks + VERIFY_TICKS + 8)
+def supervise(
+    cfg: Config, driver: Driver, ring_ticks: int
+) -> tuple[Supervisor, TickRing, list[dict[str, Any]]]:
+    """A supervisor as `gripd simulate` runs it: an in-memory ring, its events as dicts."""
+    ring = TickRing.in_memory(ring_ticks)
     events: list[dict[str, Any]] = []
-
     sup = Supervisor(
         cfg,
         driver,
@@ -78,14 +73,32 @@ def run_simulation(
             {"t_s": ev[0], "kind": ev[1], "name": ev[2], "detail": ev[3]}
         ),
     )
+    return sup, ring, events
+
+
+def start_cycle(sup: Supervisor) -> None:
+    """Queue what starts the paper's cycle once the sensors are verified."""
+    sup.commands.put(Request("activate"))
+    sup.commands.put(Request("grasp"))
+
+
+def run_simulation(
+    cfg: Config,
+    progress: Callable[[int, int], None] | None = None,
+) -> SimulationResult:
+    """Run the grasp-and-move cycle until DONE, a fault, or ``sequence.end_s``."""
+    period = cfg.rig.period_s
+    n_ticks = round(cfg.sequence.end_s / period) + 1
+    driver = SimDriver(cfg)
+    driver.open()
+    sup, ring, events = supervise(cfg, driver, n_ticks + VERIFY_TICKS + 8)
     started = False
 
     def hook(_tick: int) -> None:
         nonlocal started
         if not started and sup.mode is Mode.INACTIVE:
             started = True
-            sup.commands.put(Request("activate"))
-            sup.commands.put(Request("grasp"))
+            start_cycle(sup)
 
     loop = ControlLoop(sup, cfg.loop, period, virtual=True)
     loop.every(1, hook)

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from gripd import config as config_mod
-from gripd.commands import Request
 from gripd.config import Config
 from gripd.drivers.base import Command, Driver, Measurement
 from gripd.drivers.boards import BoardDriver
@@ -26,10 +25,9 @@ from gripd.drivers.serial import SerialDriver
 from gripd.drivers.sim import SimDriver
 from gripd.drivers.socketcan import SocketCanDriver
 from gripd.metrics import grasp_metrics
-from gripd.ring import TickRing
 from gripd.sim.emulator import CanLink, Emulator, SerialLink
-from gripd.simulate import VERIFY_TICKS
-from gripd.supervisor import Mode, Supervisor
+from gripd.simulate import VERIFY_TICKS, start_cycle, supervise
+from gripd.supervisor import Mode
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
@@ -287,17 +285,7 @@ def run_cycle(
     period = cfg.rig.period_s
     first = -VERIFY_TICKS - idle_ticks
     n = round(cfg.sequence.end_s / period) + 1 + VERIFY_TICKS + idle_ticks
-    ring = TickRing.in_memory(n + 8)
-    events: list[dict[str, Any]] = []
-    sup = Supervisor(
-        cfg,
-        driver,
-        ring,
-        verify_ticks=VERIFY_TICKS,
-        on_event=lambda ev: events.append(
-            {"t_s": ev[0], "kind": ev[1], "name": ev[2], "detail": ev[3]}
-        ),
-    )
+    sup, ring, events = supervise(cfg, driver, n + 8)
     driver.open()
     started = False
     k = first - 1
@@ -312,8 +300,7 @@ def run_cycle(
         sup.tick(k)
         if not started and sup.mode is Mode.INACTIVE and k >= -1:
             started = True
-            sup.commands.put(Request("activate"))
-            sup.commands.put(Request("grasp"))
+            start_cycle(sup)
     rows, _, _ = ring.read_since(0)
     rows = rows[rows["tick"] >= 0] if idle_ticks else rows
     return cycle_figures(rows, events, cfg)
