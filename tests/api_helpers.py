@@ -24,6 +24,7 @@ from typing import Any
 from gripd.api.client import Client
 from gripd.api.zconfig import ClientOptions
 from gripd.errors import ApiError
+from tests.daemon_helpers import reap
 
 REPO = Path(__file__).resolve().parent.parent
 GRIPCTL = [sys.executable, "-m", "gripd.gripctl"]
@@ -197,12 +198,7 @@ def gripd_api(
             wait_alive(d)
         yield d
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(10)
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
+        reap(proc)
 
 
 def replies(

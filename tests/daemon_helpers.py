@@ -101,13 +101,18 @@ def gripd_run(
     try:
         yield d
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(10)
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
+        reap(proc)
         sock.close()
+
+
+def reap(proc: subprocess.Popen[str]) -> None:
+    """A test's daemon, whatever state the test left it in: killed if alive, pipes closed."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    for stream in (proc.stdout, proc.stderr):
+        if stream is not None:
+            stream.close()
 
 
 def run_gripd(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
