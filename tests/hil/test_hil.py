@@ -224,6 +224,21 @@ def rows_after_activation(rec: Recording) -> np.ndarray:
     return rows[active[0] :]
 
 
+def first_fault(rows: np.ndarray) -> int:
+    """Index of the first row recorded with the FAULT flag (there must be one)."""
+    f = int(np.argmax((rows["flags"] & _FAULT) != 0))
+    assert rows["flags"][f] & _FAULT, "gripd never faulted"
+    return f
+
+
+def run_to_its_end(run: Run) -> None:
+    """A short scenario: gripd ends by itself (--duration, exit 0), then the emulator."""
+    assert run.gripd is not None
+    run.gripd.process.join(120.0)
+    assert run.gripd.process.exitcode == 0, run.gripd.tail()
+    assert run.emu.stop() == 0
+
+
 # --------------------------------------------------------------------------- the cycles
 
 #: the two cycle runs, started once for the session, in the background
@@ -481,10 +496,7 @@ def test_error_frames_bus_off_and_short_losses_are_counted_and_recovered(
         ),
         duration_s=plant_s_to_wall_s(profile, 0.3) + 1.0,
     )
-    assert run.gripd is not None
-    run.gripd.process.join(120.0)
-    assert run.gripd.process.exitcode == 0, run.gripd.tail()
-    assert run.emu.stop() == 0
+    run_to_its_end(run)
     g, e = run.gripd_stats(), run.emu_stats()
     assert g["faults"]["faults"] == [], g["faults"]
     bus = g["driver"]["bus"]
@@ -509,17 +521,13 @@ def test_bus_off_with_the_fault_policy_faults_and_zeroes(
         cycle=True,
         duration_s=plant_s_to_wall_s(profile, DRIVING_S + 0.1) + 1.0,
     )
-    assert run.gripd is not None
-    run.gripd.process.join(120.0)
-    assert run.gripd.process.exitcode == 0, run.gripd.tail()
-    assert run.emu.stop() == 0
+    run_to_its_end(run)
     g = run.gripd_stats()
     first = g["faults"]["faults"][0]
     assert first["code"] == "bus_error", g["faults"]
     assert g["driver"]["bus"]["bus_error_latched"] and g["driver"]["bus"]["bus_off_events"] == 1
     rows = rows_after_activation(run.recording())
-    f = int(np.argmax((rows["flags"] & _FAULT) != 0))
-    assert rows["flags"][f] & _FAULT
+    f = first_fault(rows)
     assert np.all(rows["arm_voltage_v"][f:] == 0.0) and np.all(rows["finger_voltage_v"][f:] == 0.0)
     assert rows["arm_voltage_v"][f - 1] > DRIVING_V  # it was driving the tick before
 
@@ -538,16 +546,13 @@ def test_consecutive_losses_fault_on_the_third_tick_with_zero_commanded(
         cycle=True,
         duration_s=plant_s_to_wall_s(profile, DRIVING_S + 0.1) + 1.0,
     )
-    assert run.gripd is not None
-    run.gripd.process.join(120.0)
-    assert run.gripd.process.exitcode == 0, run.gripd.tail()
-    assert run.emu.stop() == 0
+    run_to_its_end(run)
     g, e = run.gripd_stats(), run.emu_stats()
     assert g["faults"]["faults"][0]["code"] in ("arm_stale", "finger_stale"), g["faults"]
     assert e["faults_injected"]["dropped"] == 6
     rows = rows_after_activation(run.recording())
     stale = (rows["flags"] & _BOTH_FRESH) != _BOTH_FRESH
-    f = int(np.argmax((rows["flags"] & _FAULT) != 0))
+    f = first_fault(rows)
     # the fault comes on the third stale tick in a row: the two before it stale, the one
     # before those fresh (and no tick skipped in between)
     assert list(stale[f - 3 : f + 1]) == [False, True, True, True], rows["flags"][f - 4 : f + 1]
@@ -644,7 +649,7 @@ def test_emulator_killed_gripd_faults_within_3_ticks_with_zero_commanded(
     assert g["faults"]["faults"][0]["code"] in ("arm_stale", "finger_stale"), g["faults"]
     rows = rows_after_activation(run.recording())
     fresh = np.nonzero((rows["flags"] & _BOTH_FRESH) == _BOTH_FRESH)[0]
-    f = int(np.argmax((rows["flags"] & _FAULT) != 0))
+    f = first_fault(rows)
     last_fresh = int(fresh[fresh < f][-1])
     assert rows["tick"][f] - rows["tick"][last_fresh] <= 3, (
         rows["tick"][last_fresh],
