@@ -158,14 +158,18 @@ class EmulatorPeer(Peer):
         """Read until the driver has taken everything sent since ``since`` (a ``counts``).
 
         Deltas, not totals: what the emulator sent while the driver was closed is lost.
+        Only receive: ``read()`` after a ``write()`` would start a tick of its own (the
+        driver's SYNC when the loop did not send one), and the answer to that SYNC would
+        race with these counts.
         """
+        assert isinstance(d, BoardDriver)
         rx0, tx0 = since
 
         def done() -> bool:
             rx, tx = self.counts(d)
             return rx - rx0 >= tx - tx0
 
-        assert poll(done, step=d.read), f"frames did not arrive: {since} -> {self.counts(d)}"
+        assert poll(done, step=d._receive), f"frames did not arrive: {since} -> {self.counts(d)}"
 
     def exchange(self, d: Driver, k: int, cmd: Command | None = None) -> Measurement:
         emu = self.emu
@@ -178,10 +182,12 @@ class EmulatorPeer(Peer):
         if cmd is not None:
             assert isinstance(d, BoardDriver)
             sent = d.tx_frames
-            rx = emu.rx_frames
+            handled = emu.frames_done
             d.write(cmd)
             n = d.tx_frames - sent
-            assert emu.wait_for(lambda e: e.rx_frames >= rx + n, WAIT_S), "commands lost"
+            # handled, not just received: a command can make the boards send a status
+            # frame, which must be counted before the next tick's ``counts``
+            assert emu.wait_for(lambda e: e.frames_done >= handled + n, WAIT_S), "commands lost"
         return m
 
     def applied_v(self) -> tuple[float, float]:
