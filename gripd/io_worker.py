@@ -40,8 +40,9 @@ _PR_SET_PDEATHSIG = 1
 #: ticks in the loop figures (wake-up and compute p99) of the state mirror
 _WINDOW = 1000
 _PERCENTILE_EVERY_S = 0.1
-#: how long the exit waits for a cycle's plot and summary to be written (s)
-_CYCLE_WRITE_S = 10.0
+#: how long the exit waits for a cycle's plot and summary to be written (s); the
+#: recording is closed before this wait, and the daemon gives the whole exit IO_JOIN_S
+_CYCLE_WRITE_S = 2.0
 
 
 @dataclass
@@ -87,6 +88,65 @@ class StateMirror:
         return [c for c, f in self.faults.items() if f.get("active")]
 
 
+class CycleWriter:
+    """One background thread that writes finished cycles' summaries and plots.
+
+    One at a time: pyplot is not thread-safe, and a burst of short cycles (grasp,
+    then release or a fault at once, as a client may do many times) must not start
+    a plotting thread each. A cycle that finishes while another is being written
+    replaces any cycle still waiting (``replaced`` counts them; the recording has
+    them all).
+    """
+
+    def __init__(self, write: Callable[..., None], say: Callable[[str], None]) -> None:
+        self._write = write
+        self._say = say
+        self._cond = threading.Condition()
+        self._pending: tuple[Any, ...] | None = None
+        self._busy = False
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self.replaced = 0
+
+    def submit(self, job: tuple[Any, ...]) -> None:
+        with self._cond:
+            if self._pending is not None:
+                self.replaced += 1
+            self._pending = job
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="gripd-cycle", daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending is not None or self._closing)
+                job, self._pending = self._pending, None
+                if job is None:
+                    return
+                self._busy = True
+            try:
+                self._write(*job)
+            except Exception as exc:  # a plotting bug must not stop the next cycle's plot
+                self._say(f"gripd: cannot write the cycle's plot/summary: {exc!r}")
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    @property
+    def idle(self) -> bool:
+        return self._pending is None and not self._busy
+
+    def close(self, timeout_s: float) -> bool:
+        """Write what is waiting, within ``timeout_s``; True when everything was written."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+            return self._cond.wait_for(lambda: self.idle, timeout_s)
+
+
 class IoWorker:
     """Runs in the I/O process (or thread) until the control side shuts it down."""
 
@@ -101,7 +161,7 @@ class IoWorker:
         self._last_percentile = 0.0
         self._cycle: list[np.ndarray] | None = None
         self._cycle_events: list[dict[str, Any]] = []
-        self._cycle_writers: list[threading.Thread] = []
+        self._cycle_writer = CycleWriter(self._write_cycle, self._say)
         self._next_id = 1
         self._futures: dict[int, Future[Reply]] = {}
         self._lock = threading.Lock()
@@ -155,12 +215,13 @@ class IoWorker:
                     break  # the control process is gone (pdeathsig normally ends us first)
             self._pump()
         finally:
-            if self.api is not None:
-                self.api.close()
-            for t in self._cycle_writers:
-                t.join(_CYCLE_WRITE_S)
+            # the recording first: it is the data; then the API; a plot last (and bounded)
             if self._recorder is not None:
                 self._recorder.close()
+            if self.api is not None:
+                self.api.close()
+            if not self._cycle_writer.close(_CYCLE_WRITE_S):
+                self._say("gripd: exit: the last cycle's plot was not finished in time")
             if spec.status_line:
                 sys.stdout.write("\n")
                 sys.stdout.flush()
@@ -187,15 +248,27 @@ class IoWorker:
             pass
 
     def _deliver_replies(self) -> None:
-        while True:
-            raw = self.ch.replies.pop()
-            if raw is None:
-                return
+        raw = self.ch.replies.pop()
+        if raw is None:
+            return
+        # the control thread pushed the events of a command (mode, step, faults) before
+        # its reply: mirror them first, or a client's next `status` could contradict
+        # the reply it has just been given (deactivate -> "inactive", status -> "active")
+        self._drain_events()
+        while raw is not None:
             msg = json.loads(raw)
             with self._lock:
                 fut = self._futures.pop(int(msg["id"]), None)
             if fut is not None and not fut.done():
                 fut.set_result(msg["reply"])
+            raw = self.ch.replies.pop()
+
+    def _drain_events(self) -> None:
+        while True:
+            raw = self.ch.events.pop()
+            if raw is None:
+                return
+            self._event(json.loads(raw))
 
     def _pump(self) -> None:
         # replies first, and again between the longer steps: a client is waiting on
@@ -219,11 +292,7 @@ class IoWorker:
             for fn in self.on_rows:
                 fn(rows)
             deliver()
-        while True:
-            raw = self.ch.events.pop()
-            if raw is None:
-                break
-            self._event(json.loads(raw))
+        self._drain_events()
 
     def _mirror(self, rows: np.ndarray) -> None:
         st = self.state
@@ -285,18 +354,14 @@ class IoWorker:
     def _finish_cycle(self) -> None:
         """After a grasp cycle: its summary and Fig. 8 plot in the output folder.
 
-        In a thread: plotting takes ~1 s, and this thread also resolves the API's
-        command replies (they would wait behind the plot).
+        On the cycle writer's thread: plotting takes ~1 s, and this thread also
+        resolves the API's command replies (they would wait behind the plot).
         """
         cycle, self._cycle = self._cycle, None
         out = self.spec.out_dir
         if not cycle or out is None:
             return
-        t = threading.Thread(
-            target=self._write_cycle, args=(cycle, list(self._cycle_events), out), daemon=True
-        )
-        t.start()
-        self._cycle_writers.append(t)
+        self._cycle_writer.submit((cycle, list(self._cycle_events), out))
 
     def _write_cycle(self, cycle: list[np.ndarray], events: list[dict[str, Any]], out: str) -> None:
         from gripd.metrics import grasp_metrics

@@ -1,0 +1,103 @@
+"""The I/O worker's own logic, in-process: the order it hands things to clients, and
+the cycle writer (the daemon tests drive it through real processes)."""
+
+from __future__ import annotations
+
+import threading
+
+from gripd.io_worker import CycleWriter, IoSpec, IoWorker
+from gripd.ipc import Channels, Layout, ShmCommandQueue, event_writer
+
+WAIT_S = 10.0
+
+
+def test_a_reply_reaches_the_client_after_the_events_that_came_before_it() -> None:
+    """Read-your-writes: when `deactivate` answers "inactive", a `status` asked the moment
+    the reply arrives must say "inactive" too (the mirror has the mode event already)."""
+    layout = Layout()
+    ch = Channels(memoryview(bytearray(layout.size)), layout, init=True)
+    spec = IoSpec(
+        shm=None, layout=layout, wake=None, parent_pid=0, config={}, period_s=0.002, start_ns=0
+    )
+    worker = IoWorker(spec, ch, wake_fd=-1)
+    seen_at_reply: list[str] = []
+    fut = worker.submit("deactivate", {})
+    fut.add_done_callback(lambda _f: seen_at_reply.append(worker.state.mode))
+    # the control thread, as the supervisor does it: the transition's event, then the reply
+    control = ShmCommandQueue(ch, poke=lambda: None)
+    req = control.poll()
+    assert req is not None and req.verb == "deactivate"
+    event_writer(ch, poke=lambda: None)((1.0, "mode", "inactive", "by command"))
+    req.reply({"ok": True, "mode": "inactive"})
+    worker._pump()
+    assert fut.result() == {"ok": True, "mode": "inactive"}
+    assert seen_at_reply == ["inactive"]
+
+
+class _Plots:
+    """A write function that blocks until released, and remembers what it wrote."""
+
+    def __init__(self) -> None:
+        self.written: list[str] = []
+        self.started = threading.Event()
+        self.release = threading.Event()
+        self.running = 0
+        self.most_at_once = 0
+        self._lock = threading.Lock()
+
+    def write(self, name: str) -> None:
+        with self._lock:
+            self.running += 1
+            self.most_at_once = max(self.most_at_once, self.running)
+        self.started.set()
+        try:
+            assert self.release.wait(WAIT_S)
+            if name == "broken":
+                raise RuntimeError("a plotting bug")
+            self.written.append(name)
+        finally:
+            with self._lock:
+                self.running -= 1
+
+
+def test_cycle_writer_writes_one_at_a_time_and_the_latest_waiting_cycle() -> None:
+    plots = _Plots()
+    said: list[str] = []
+    w = CycleWriter(plots.write, said.append)
+    w.submit(("first",))
+    assert plots.started.wait(WAIT_S)
+    for name in ("second", "broken", "third"):  # a burst while the first is written
+        w.submit((name,))
+    plots.release.set()
+    assert w.close(WAIT_S)
+    assert plots.written == ["first", "third"]
+    assert w.replaced == 2 and plots.most_at_once == 1
+    assert not said
+
+
+def test_a_failing_write_is_reported_and_the_next_cycle_still_written() -> None:
+    plots = _Plots()
+    plots.release.set()
+    said: list[str] = []
+    reported = threading.Event()
+    w = CycleWriter(plots.write, lambda text: (said.append(text), reported.set()))
+    w.submit(("broken",))
+    assert reported.wait(WAIT_S)
+    w.submit(("after",))
+    assert w.close(WAIT_S)
+    assert plots.written == ["after"]
+    assert "a plotting bug" in said[0]
+
+
+def test_closing_gives_up_on_a_write_after_its_budget() -> None:
+    plots = _Plots()
+    w = CycleWriter(plots.write, lambda _: None)
+    w.submit(("slow",))
+    assert plots.started.wait(WAIT_S)
+    assert not w.close(0.05)  # still plotting: the exit goes on without it
+    plots.release.set()
+    assert w.close(WAIT_S) and plots.written == ["slow"]
+
+
+def test_closing_an_unused_writer_returns_at_once() -> None:
+    assert CycleWriter(lambda: None, lambda _: None).close(0.0)
