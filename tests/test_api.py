@@ -171,15 +171,33 @@ def test_status_faults_config_answer_once_from_the_io_side(alpha: Daemon) -> Non
         assert cfg["config"]["rig"]["name"] == "alpha"
         assert cfg["clock"]["period_s"] == 0.002
         assert cfg["telemetry"]["row_size"] == telemetry.ROW_SIZE
-        # the status round trip does not wait for a control tick (2 ms)
-        lat = []
-        for _ in range(200):
-            t = time.perf_counter()
-            c.call("alpha", "status")
-            lat.append(time.perf_counter() - t)
-        assert float(np.median(lat)) < 0.002, f"median status RTT {np.median(lat) * 1e3:.2f} ms"
     finally:
         c.close()
+
+
+def test_status_needs_no_control_tick(tmp_path: Path, secrets: Secrets) -> None:
+    """`status` is answered on the I/O side from the mirrored state: it still answers while
+    the control thread is blocked (the sim driver's stall knob, a hung bus) and no tick
+    runs. (How fast it answers is a benchmark: `make bench`, zenoh_api.)"""
+    with gripd_api(
+        tmp_path,
+        "lambda",
+        secrets,
+        "recording.enabled=false",
+        "driver.faults.stall_after_s=1.0",
+        "driver.faults.stall_s=6",
+    ) as d:
+        c = d.client("operator")
+        try:
+
+            def stalled() -> Any:
+                a = c.call("lambda", "status")
+                b = c.call("lambda", "status")
+                return a["ok"] and b["ok"] and a["tick"] is not None and a["tick"] == b["tick"]
+
+            wait_for(stalled, 20, "two status replies with no tick between them")
+        finally:
+            c.close()
 
 
 def test_viewer_receives_state_telemetry_and_events(alpha: Daemon) -> None:
