@@ -243,7 +243,7 @@ def test_viewer_is_denied_every_mutating_command(alpha: Daemon) -> None:
                 assert r["ok"] is False or "applied_tick" not in r
         viewer.session.put(k.setpoint, b'{"arm_position_rad": 0.0}')
         after = op.call("alpha", "status")
-        assert after["mode"] == "active", "the cycle was not disturbed"
+        assert after["mode"] == before["mode"], "the viewer changed nothing"
         assert after["api"]["setpoints"] == before["api"]["setpoints"]
     finally:
         viewer.close()
@@ -397,9 +397,12 @@ def test_bad_input_for_every_verb_gets_exactly_one_error_reply(beta: Daemon) -> 
         for key in ("gripd/beta/cmd/launch", "gripd/beta/cmd/move/fast", "gripd/beta/cmd"):
             (got,) = replies(c, key, b"{}")
             assert got["error"]["code"] == "unknown_verb", key
-        # a command with a wildcard key is refused, never applied
-        for r in replies(c, "gripd/beta/cmd/*", b"{}"):
-            assert "applied_tick" not in r
+        # a wildcard key: every verb it covers answers once; the commands refuse it
+        got = replies(c, "gripd/beta/cmd/*", b"{}")
+        assert len(got) == len(VERBS), got
+        refused = [r for r in got if not r["ok"]]
+        assert [r["error"]["code"] for r in refused] == ["bad_key"] * len(MUTATING_VERBS)
+        assert all("applied_tick" not in r for r in got)
         st = c.call("beta", "status")
         assert st["mode"] == "active" and st["step"] == "idle" and st["faults"] == []
     finally:
