@@ -168,6 +168,9 @@ class LoopConfig(_Section):
     #: where recording, status line and API run: a separate process (no GIL contention
     #: with the control thread) or a thread of the control process (for comparison only)
     io: Literal["process", "thread"] = "process"
+    #: the I/O side (recording, API) taking no ticks from the ring this long, once it has
+    #: started, is a fault (io_stalled): outputs zero, exit 1, and systemd restarts gripd
+    io_stall_s: Annotated[float, Field(ge=0.5, le=60)] = 3.0
 
 
 # --- hardware: nominal physical description, shared by the simulator and the calibration
@@ -508,6 +511,18 @@ class Config(_Section):
     @property
     def wall_period_s(self) -> float:
         return self.loop.wall_period_s or self.rig.period_s
+
+    @model_validator(mode="after")
+    def _ring_outlasts_a_stall(self) -> Config:
+        # the stall is checked every 0.1 s: half a second of margin
+        held_s = self.loop.ring_ticks * self.wall_period_s
+        if held_s < self.loop.io_stall_s + 0.5:
+            raise ValueError(
+                f"loop.ring_ticks holds {held_s:g} s of ticks, less than "
+                f"loop.io_stall_s ({self.loop.io_stall_s:g} s) + 0.5 s: rows would be lost "
+                "before a stalled I/O process is noticed"
+            )
+        return self
 
 
 # --------------------------------------------------------------------------- loading

@@ -39,6 +39,7 @@ from gripd.io_worker import IoSpec, IoWorker, io_process_main
 from gripd.ipc import Channels, Layout, SharedChannels, ShmCommandQueue, Wakeup, event_writer
 from gripd.loop import ControlLoop, RealtimeReport, realtime_setup
 from gripd.notify import SdNotifier, ticks_between_pings
+from gripd.ring import TickRing
 from gripd.supervisor import Mode, Supervisor
 
 #: how long the I/O process may take to drain and close the recording at exit (s)
@@ -108,6 +109,45 @@ class _IoHandle:
             self.shared.close()
         self.wake.close()
         return done
+
+
+#: loop stop reasons that are the I/O side's failure: exit 1 (systemd restarts gripd)
+_IO_FAULTS = {
+    "io_died": "the I/O process died",
+    "io_stalled": "the I/O process stalled",
+}
+
+
+class IoStallWatch:
+    """The I/O side's progress as the control thread sees it: the ring's consumed word.
+
+    Armed once the I/O side has taken its first ticks (it imports and opens the API
+    first, which takes a while on a slow host); then rows waiting and no progress for
+    ``stall_s`` is a stall. Two shared words read: cheap enough for any tick.
+    """
+
+    def __init__(self, ring: TickRing, stall_s: float) -> None:
+        self.ring = ring
+        self.stall_s = stall_s
+        self._last = 0
+        self._since_s = 0.0
+
+    def lag(self) -> int | None:
+        """Ticks the I/O side has yet to take; None before it has taken any."""
+        consumed = self.ring.consumed()
+        return self.ring.written() - consumed if consumed else None
+
+    def stalled_s(self, now_s: float) -> float | None:
+        """How long the I/O side has made no progress, once that is ``stall_s`` or more."""
+        consumed = self.ring.consumed()
+        if consumed == 0:
+            return None
+        if consumed != self._last or self.ring.written() == consumed:
+            self._last = consumed
+            self._since_s = now_s
+            return None
+        idle_s = now_s - self._since_s
+        return idle_s if idle_s >= self.stall_s else None
 
 
 def _record_path(cfg: Config, opts: RunOptions) -> Path | None:
@@ -189,8 +229,8 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
         loop.run(max_ticks=max_ticks)
         reason = loop.stop_reason or "duration reached"
         sup.shutdown(reason)
-        if reason == "io_died":
-            reason = "the I/O process died"
+        if reason in _IO_FAULTS:
+            reason = _IO_FAULTS[reason]
             exit_code = 1
         if sup.mode is Mode.UNCONFIGURED:
             exit_code = 1
@@ -242,14 +282,17 @@ def _add_hooks(
         # from the loop's own progress: a loop that stops ticking stops pinging
         loop.every(every, lambda _t: sd.watchdog())
     ticks_per_s = max(1, round(1.0 / period))
+    watch = IoStallWatch(io.channels.ticks, cfg.loop.io_stall_s)
 
     def status(_tick: int) -> None:
         w = loop.window
         seq = sup.sequence
+        lag = watch.lag()
         sd.status(
             f"{sup.mode.name.lower()} step={seq.step.name.lower() if seq else 'idle'} "
             f"wake_p99={w.percentile(99) * 1e6:.0f}us max={w.max_s * 1e6:.0f}us "
-            f"overruns={loop.overruns} faults={','.join(sup.faults.active) or '-'}"
+            f"overruns={loop.overruns} faults={','.join(sup.faults.active) or '-'} "
+            f"io_lag={'starting' if lag is None else lag}"
         )
         w.reset()
         if not io.alive():
@@ -257,6 +300,17 @@ def _add_hooks(
             loop.stop("io_died")
 
     loop.every(ticks_per_s, status)
+
+    def io_progress(_tick: int) -> None:
+        stalled_s = watch.stalled_s(time.monotonic())
+        if stalled_s is not None:
+            sup.fault(
+                "io_stalled",
+                f"the I/O process took no ticks for {stalled_s:.1f} s: no recording, no API",
+            )
+            loop.stop("io_stalled")
+
+    loop.every(max(1, round(0.1 / period)), io_progress)
     if opts.cycle:
         started = [False]
 

@@ -293,6 +293,8 @@ class IoWorker:
                 fn(rows)
             deliver()
         self._drain_events()
+        # progress the control side can see: a pump that hangs stops moving this
+        self.ch.ticks.mark_consumed(self._since)
 
     def _mirror(self, rows: np.ndarray) -> None:
         st = self.state

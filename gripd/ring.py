@@ -6,7 +6,8 @@ process) or in shared memory (the I/O process reads it).  Readers view the
 same bytes as a numpy structured array.
 
 Layout: a 64-byte header (``count``: rows written so far, ``capacity``, row
-size), then ``capacity`` rows.  The producer writes the row, then the count
+size, ``consumed``: how far the reader has got, which the producer watches),
+then ``capacity`` rows.  The producer writes the row, then the count
 (x86 keeps stores in order; CPython does not reorder them).  The count is
 read and written as one aligned 8-byte word through ctypes: ``struct`` packs
 byte by byte, and a reader catching a half-written count (seen under qemu,
@@ -51,6 +52,8 @@ FIELD_NAMES = tuple(name for name, _, _ in TICK_FIELDS)
 
 HEADER = struct.Struct("<QQQ")
 HEADER_SIZE = 64
+#: the consumer's progress word, after the header's (count, capacity, row size)
+_CONSUMED_OFFSET = HEADER.size
 
 
 class Flags(IntFlag):
@@ -92,6 +95,10 @@ class TickRing:
         self.capacity = capacity
         #: the shared row count, one aligned word (see the module docstring)
         self._count = word(self.buf, 0)
+        #: how far the consumer has got (its ``since``): the producer's view of its progress
+        self._consumed = word(self.buf, _CONSUMED_OFFSET)
+        if init:
+            self._consumed.value = 0
         self.count = self._count.value
         self._rows = np.frombuffer(self.buf, dtype=TICK_DTYPE, count=capacity, offset=HEADER_SIZE)
         self._pack = TICK_STRUCT.pack_into
@@ -115,9 +122,16 @@ class TickRing:
     def written(self) -> int:
         return self._count.value
 
+    def consumed(self) -> int:
+        """What the consumer last said it has taken (``mark_consumed``)."""
+        return self._consumed.value
+
+    def mark_consumed(self, since: int) -> None:
+        self._consumed.value = since
+
     def release(self) -> None:
         """Drop the views into the buffer (so shared memory can be unmapped)."""
-        del self._count, self._rows
+        del self._count, self._consumed, self._rows
         self.buf.release()
 
     def read_since(self, since: int) -> tuple[np.ndarray, int, int]:

@@ -436,3 +436,9 @@ def test_random_yaml_files_raise_only_config_errors(
         c.load(path)
     except ConfigError as exc:
         assert exc.problems
+
+
+def test_the_tick_ring_must_outlast_an_io_stall() -> None:
+    (problem,) = _problems({"loop": {"ring_ticks": 900, "io_stall_s": 1.5}})  # 1.8 s of ticks
+    assert "loop.ring_ticks holds 1.8 s" in problem and "loop.io_stall_s (1.5 s)" in problem
+    assert c.validate({"loop": {"ring_ticks": 1000, "io_stall_s": 1.5}}).loop.io_stall_s == 1.5

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 from pathlib import Path
 
@@ -181,3 +182,41 @@ def test_a_crash_inside_the_loop_still_ends_with_zero_written(tmp_path: Path) ->
     rows = _rows(d.out)  # the recording was closed properly and is readable
     assert rows["t_s"][-1] >= 0.9
     assert np.abs(rows["arm_voltage_v"]).max() > 0.0  # it was driving before the crash
+
+
+def _io_process(pid: int) -> int:
+    """The I/O process among gripd's children (not multiprocessing's resource tracker)."""
+    for kid in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+            return int(kid)
+    raise AssertionError("gripd has no I/O process")
+
+
+def test_a_stalled_io_process_is_a_fault_with_outputs_zero_and_exit_1(tmp_path: Path) -> None:
+    """SIGSTOP the I/O process (alive, but taking nothing: what a hung pump looks like).
+    After loop.io_stall_s the control side faults and exits 1; once the I/O process
+    runs again it still closes a recording with every tick in it."""
+    with gripd_run(tmp_path, "loop.io_stall_s=1.0", cycle=True) as d:
+        d.wait_for("READY=1")
+        while "io_lag=starting" in d.messages[-1][1] or "io_lag=" not in d.messages[-1][1]:
+            d.wait_for("io_lag=")  # the watch is armed once the I/O side has taken ticks
+        io_pid = _io_process(d.proc.pid)
+        os.kill(io_pid, signal.SIGSTOP)
+        try:
+            d.wait_for("STOPPING=1", timeout_s=20)
+        finally:
+            os.kill(io_pid, signal.SIGCONT)
+        rc, err, stats = d.finish()
+    assert rc == 1, err
+    assert "the I/O process stalled" in err and "Traceback" not in err
+    assert "io_stalled" in stats["faults"]["active"]
+    assert stats["driver"]["last_arm_voltage_v"] == 0.0
+    assert stats["driver"]["last_finger_voltage_v"] == 0.0
+    rec = read_recording(d.out / "recording.mcap")
+    rows = rec.rows
+    assert len(rows) == stats["loop"]["ticks"] + 1  # nothing lost while it was stopped
+    assert np.all(np.diff(rows["tick"]) >= 1)
+    last = rows[-1]
+    assert last["mode"] == Mode.SHUTDOWN
+    assert last["arm_voltage_v"] == 0.0 and last["finger_voltage_v"] == 0.0
+    assert [e["name"] for e in rec.events if e["kind"] == "fault"] == ["io_stalled"]

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import threading
 
+from gripd.daemon import IoStallWatch
 from gripd.io_worker import CycleWriter, IoSpec, IoWorker
 from gripd.ipc import Channels, Layout, ShmCommandQueue, event_writer
+from gripd.ring import TickRing
 
 WAIT_S = 10.0
 
@@ -101,3 +103,21 @@ def test_closing_gives_up_on_a_write_after_its_budget() -> None:
 
 def test_closing_an_unused_writer_returns_at_once() -> None:
     assert CycleWriter(lambda: None, lambda _: None).close(0.0)
+
+
+def test_the_stall_watch_arms_at_the_first_ticks_taken_and_needs_rows_waiting() -> None:
+    ring = TickRing.in_memory(64)
+    watch = IoStallWatch(ring, stall_s=1.0)
+    row = (0, 0.0, *[0.0] * 10, 0, 0, 0, 0)
+    for _ in range(5):
+        ring.push(*row)
+    assert watch.stalled_s(0.0) is None and watch.lag() is None
+    assert watch.stalled_s(100.0) is None, "not armed before the I/O side took anything"
+    ring.mark_consumed(5)
+    assert watch.stalled_s(100.0) is None and watch.lag() == 0
+    assert watch.stalled_s(200.0) is None, "nothing waiting is no stall"
+    ring.push(*row)
+    assert watch.stalled_s(200.5) is None and watch.lag() == 1
+    assert watch.stalled_s(201.0) == 1.0
+    ring.mark_consumed(6)
+    assert watch.stalled_s(202.0) is None, "progress resets it"
