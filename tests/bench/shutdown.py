@@ -20,6 +20,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -56,7 +57,15 @@ def one_run(tmp: Path, i: int) -> dict[str, Any]:
             _recv(sock)
         t0 = time.perf_counter()
         proc.send_signal(15)
-        proc.wait(30)  # waitpid: returns as soon as the process has exited
+        # a blocking waitpid, which returns as soon as the process has exited: Popen.wait
+        # with a timeout polls with a back-off of up to 50 ms, and read a 40 ms exit as 64
+        # or 115 ms; a timer kills a daemon that does not exit
+        guard = threading.Timer(30.0, proc.kill)
+        guard.start()
+        try:
+            proc.wait()
+        finally:
+            guard.cancel()
         exit_s = time.perf_counter() - t0
         err = proc.stderr.read() if proc.stderr else ""
     finally:
