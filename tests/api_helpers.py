@@ -24,7 +24,7 @@ from typing import Any
 from gripd.api.client import Client
 from gripd.api.zconfig import ClientOptions
 from gripd.errors import ApiError
-from tests.daemon_helpers import reap
+from tests.daemon_helpers import children, reap
 
 REPO = Path(__file__).resolve().parent.parent
 GRIPCTL = [sys.executable, "-m", "gripd.gripctl"]
@@ -94,8 +94,7 @@ class Daemon:
 
     def pids(self) -> list[int]:
         """The control process and its children (the I/O process, multiprocessing's helper)."""
-        kids = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text().split()
-        return [self.proc.pid, *map(int, kids)]
+        return [self.proc.pid, *children(self.proc.pid)]
 
     def stop(self, timeout_s: float = 20.0) -> tuple[int, str, dict[str, Any]]:
         if self.proc.poll() is None:

@@ -115,6 +115,19 @@ def reap(proc: subprocess.Popen[str]) -> None:
             stream.close()
 
 
+def children(pid: int) -> list[int]:
+    """The process's children (gripd's I/O process, multiprocessing's resource tracker)."""
+    return [int(k) for k in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def io_process(pid: int) -> int:
+    """gripd's I/O process among its children (not multiprocessing's resource tracker)."""
+    for kid in children(pid):
+        if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+            return kid
+    raise AssertionError("gripd has no I/O process")
+
+
 def run_gripd(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*GRIPD, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout_s, check=False

@@ -12,7 +12,7 @@ import pytest
 from gripd.recording import read_recording
 from gripd.ring import Flags
 from gripd.supervisor import Mode
-from tests.daemon_helpers import gripd_run, run_gripd
+from tests.daemon_helpers import gripd_run, io_process, run_gripd
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -184,14 +184,6 @@ def test_a_crash_inside_the_loop_still_ends_with_zero_written(tmp_path: Path) ->
     assert np.abs(rows["arm_voltage_v"]).max() > 0.0  # it was driving before the crash
 
 
-def _io_process(pid: int) -> int:
-    """The I/O process among gripd's children (not multiprocessing's resource tracker)."""
-    for kid in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
-        if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
-            return int(kid)
-    raise AssertionError("gripd has no I/O process")
-
-
 def test_a_stalled_io_process_is_a_fault_with_outputs_zero_and_exit_1(tmp_path: Path) -> None:
     """SIGSTOP the I/O process (alive, but taking nothing: what a hung pump looks like).
     After loop.io_stall_s the control side faults and exits 1; once the I/O process
@@ -200,7 +192,7 @@ def test_a_stalled_io_process_is_a_fault_with_outputs_zero_and_exit_1(tmp_path: 
         d.wait_for("READY=1")
         while "io_lag=starting" in d.messages[-1][1] or "io_lag=" not in d.messages[-1][1]:
             d.wait_for("io_lag=")  # the watch is armed once the I/O side has taken ticks
-        io_pid = _io_process(d.proc.pid)
+        io_pid = io_process(d.proc.pid)
         os.kill(io_pid, signal.SIGSTOP)
         try:
             d.wait_for("STOPPING=1", timeout_s=20)
