@@ -352,6 +352,9 @@ def test_corrupt_on_serial_breaks_the_crc() -> None:
         cfg = load_cfg("emulator.faults.corrupt_probability=1.0", base=PAPER_YAML)
         emu = Emulator(cfg, SerialLink(master, "pty"))
         emu.start()
+        # the start-up heartbeats go out first, so they come before the damaged answer
+        # and are read by the time it is (otherwise the poll can end before them)
+        assert emu.wait_for(lambda e: e.status_sent >= 2, WAIT_S)
         fd = os.open(path, os.O_RDWR | os.O_NONBLOCK | os.O_NOCTTY)
         try:
             os.write(fd, encode_frame(SYNC_ID, encode_sync(0)))
