@@ -253,18 +253,6 @@ def gripd_api(
         reap(proc)
 
 
-def wait_for(predicate: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    """Poll ``predicate`` (a query to a daemon, a file) until it returns something true
-    (returned), within a deadline; for what no subscriber or event tells."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = predicate()
-        if v:
-            return v
-        time.sleep(0.02)  # a poll interval between queries, not a wait for something
-    raise AssertionError(f"not within {timeout_s} s: {what}")
-
-
 def replies(
     c: Client, key: str, payload: bytes | None, timeout_s: float = 2.0
 ) -> list[dict[str, Any]]:

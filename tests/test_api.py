@@ -53,7 +53,7 @@ from tests.api_helpers import (
     run_gripctl,
     run_gripd,
     wait_alive,
-    wait_for,
+    wait_until,
     write_secrets,
 )
 
@@ -262,7 +262,7 @@ def test_status_needs_no_control_tick(tmp_path: Path, secrets: Secrets) -> None:
                 b = c.call("lambda", "status")
                 return a["ok"] and b["ok"] and a["tick"] is not None and a["tick"] == b["tick"]
 
-            wait_for(stalled, WAIT_S, "two status replies with no tick between them")
+            wait_until(stalled, "two status replies with no tick between them", WAIT_S)
         finally:
             c.close()
 
@@ -513,7 +513,7 @@ def test_streamed_setpoints_reach_the_loop_and_the_deadman_holds(rig: Daemon) ->
             return abs(s["arm"]["reference_rad"] - 0.049) < 1e-9 and s
 
         # the last setpoint is the arm's reference (the state mirror lags a tick or so)
-        st = wait_for(at_the_last_setpoint, WAIT_S, "the last setpoint applied")
+        st = wait_until(at_the_last_setpoint, "the last setpoint applied", WAIT_S)
         assert st["api"]["setpoints"] == n0["setpoints"] + 50
         assert st["api"]["setpoints_refused"] == n0["setpoints_refused"], st["api"]
         # the stream stopped: the deadman (0.2 s of control time) holds the last setpoint
@@ -523,13 +523,13 @@ def test_streamed_setpoints_reach_the_loop_and_the_deadman_holds(rig: Daemon) ->
         )
         assert at_the_last_setpoint()["mode"] == "active"
         c.session.put(k.setpoint, b'{"arm_position_rad": NaN}')
-        wait_for(
+        wait_until(
             lambda: (
                 c.call(rig.name, "status")["api"]["setpoints_refused"]
                 == n0["setpoints_refused"] + 1
             ),
-            WAIT_S,
             "the NaN setpoint counted as refused",
+            WAIT_S,
         )
     finally:
         sub.undeclare()
@@ -726,7 +726,7 @@ def test_full_paper_cycle_by_gripctl_activate_and_grasp_wait(cycle: Cycle) -> No
     assert steps[-1] == "done" and "grasp_hold" in steps and "carry" in steps, out
     assert "grasp: held at t" in out
     path = cycle.daemon.out / "summary.json"  # written by the daemon when the cycle ended
-    wait_for(path.exists, WAIT_S, "the cycle's summary.json")
+    wait_until(path.exists, "the cycle's summary.json", WAIT_S)
     summary = json.loads(path.read_text())
     assert summary["impact_time_s"] is not None, summary
     assert summary["outcome"] == "held", summary

@@ -18,7 +18,7 @@ import pytest
 from gripd.api.protocol import Keys
 from gripd.api.zconfig import MAX_MESSAGE_BYTES
 from gripd.commands import VERBS
-from tests.api_helpers import Daemon, Secrets, gripd_api, replies, wait_for, write_secrets
+from tests.api_helpers import Daemon, Secrets, gripd_api, replies, wait_until, write_secrets
 from tests.daemon_helpers import io_process, memory
 
 pytestmark = pytest.mark.timeout(180)
@@ -37,7 +37,7 @@ def rig(tmp_path: Path, secrets: Secrets) -> Iterator[Daemon]:
     with gripd_api(tmp_path, "hostile", secrets, "recording.enabled=false") as d:
         c = d.client(timeout_s=WAIT_S)
         try:  # alive comes with the API; the sensors are verified a few ticks later
-            wait_for(lambda: c.call(d.name, "status")["mode"] == "inactive", WAIT_S, "inactive")
+            wait_until(lambda: c.call(d.name, "status")["mode"] == "inactive", "inactive", WAIT_S)
         finally:
             c.close()
         yield d
@@ -131,10 +131,10 @@ def test_a_setpoint_put_on_a_wildcard_key_is_refused_counted_with_an_event(rig: 
         hold_rad = c.call(rig.name, "status")["arm"]["reference_rad"]
         for key in ("gripd/*/setpoint", "gripd/**", f"gripd/{rig.name}/*"):
             c.session.put(key, b'{"arm_position_rad": 0.3}')
-        api = wait_for(
+        api = wait_until(
             lambda: (a := c.call(rig.name, "status")["api"])["setpoints"] == 3 and a,
-            WAIT_S,
             "the three puts counted",
+            WAIT_S,
         )
         assert api["setpoints_refused"] == 3 and api["wildcard_refused"] == 3, api
         assert api["last_setpoint_error"].startswith("bad_key: "), api
@@ -151,10 +151,10 @@ def test_a_setpoint_put_on_a_wildcard_key_is_refused_counted_with_an_event(rig: 
         assert c.call(rig.name, "status")["api"]["wildcard_refused"] == 4
         # and on the rig's own key the setpoint is taken
         c.session.put(k.setpoint, b'{"arm_position_rad": 0.3}')
-        wait_for(
+        wait_until(
             lambda: c.call(rig.name, "status")["arm"]["reference_rad"] == 0.3,
-            WAIT_S,
             "the concrete setpoint applied",
+            WAIT_S,
         )
     finally:
         sub.undeclare()

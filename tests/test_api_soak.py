@@ -26,7 +26,7 @@ from tests.api_helpers import (
     Daemon,
     Secrets,
     gripd_api,
-    wait_for,
+    wait_until,
     write_secrets,
 )
 from tests.bench.api_soak import IO_PER_SESSION_MB, RIG, Session, Tally, drive
@@ -51,7 +51,7 @@ def rig(tmp_path: Path) -> Iterator[Daemon]:
     with gripd_api(tmp_path, RIG, secrets) as d:
         c = d.client(timeout_s=REPLY_TIMEOUT_S)
         try:  # alive comes with the API; the sensors are verified a few ticks later
-            wait_for(lambda: c.call(d.name, "status")["mode"] == "inactive", 60, "inactive")
+            wait_until(lambda: c.call(d.name, "status")["mode"] == "inactive", "inactive", 60)
             assert c.call(d.name, "activate")["ok"]
         finally:
             c.close()

@@ -20,7 +20,7 @@ from gripd.api import telemetry
 from gripd.api.client import Client
 from gripd.api.protocol import Keys
 from gripd.control.sequence import FINAL_STEPS, Step
-from tests.api_helpers import Daemon, Secrets, gripd_api, wait_for, write_secrets
+from tests.api_helpers import Daemon, Secrets, gripd_api, wait_until, write_secrets
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -101,7 +101,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Daemon, Clie
         c = d.client(timeout_s=WAIT_S)
         views = Views(c, d)
         try:
-            wait_for(lambda: c.call(d.name, "status")["mode"] == "inactive", WAIT_S, "inactive")
+            wait_until(lambda: c.call(d.name, "status")["mode"] == "inactive", "inactive", WAIT_S)
             yield d, c, views
         finally:
             views.close()
@@ -155,7 +155,7 @@ def test_every_ending_is_one_final_step_in_all_four_views(
     c.call(name, "activate")
     home = c.call(name, "move", {"position_rad": 0.0, "duration_s": 1.0})
     assert home["ok"], home
-    wait_for(lambda: abs(c.call(name, "status")["arm"]["position_rad"]) < 0.01, WAIT_S, "home")
+    wait_until(lambda: abs(c.call(name, "status")["arm"]["position_rad"]) < 0.01, "home", WAIT_S)
     first = len(views.events)
     g = c.call(name, "grasp", args)
     assert g["ok"] and g["step"] == "move_to_object", g

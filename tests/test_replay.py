@@ -30,7 +30,7 @@ from tests.api_helpers import (
     REPLY_TIMEOUT_S,
     free_port,
     gripd_api,
-    wait_for,
+    wait_until,
     write_secrets,
 )
 from tests.wire_helpers import REPO, SIM_YAML, serial_pair
@@ -120,7 +120,7 @@ def test_a_live_daemon_with_commands_and_an_estop_replays_exactly(tmp_path: Path
         c = d.client()
         try:
             rig = d.name
-            wait_for(lambda: c.call(rig, "status").get("mode") == "inactive", 60, "inactive")
+            wait_until(lambda: c.call(rig, "status").get("mode") == "inactive", "inactive", 60)
             for verb, args in (
                 ("activate", {}),
                 ("move", {"position_rad": 0.05, "duration_s": 0.3}),
@@ -129,16 +129,16 @@ def test_a_live_daemon_with_commands_and_an_estop_replays_exactly(tmp_path: Path
             ):
                 r = c.call(rig, verb, args)
                 assert r["ok"], r
-            wait_for(
+            wait_until(
                 lambda: c.call(rig, "status").get("arm", {}).get("reference_rad") == 0.05,
-                60,
                 "the move's end",
+                60,
             )
             r = c.call(rig, "grasp", SHORT_CYCLE)
             assert r["ok"], r
-            wait_for(lambda: c.call(rig, "status").get("step") == "carry", 120, "the carry")
+            wait_until(lambda: c.call(rig, "status").get("step") == "carry", "the carry", 120)
             d.proc.send_signal(signal.SIGUSR1)  # the local e-stop, wherever the cycle is
-            wait_for(lambda: c.call(rig, "status").get("mode") == "fault", 60, "the e-stop")
+            wait_until(lambda: c.call(rig, "status").get("mode") == "fault", "the e-stop", 60)
             assert c.call(rig, "reset")["ok"]
         finally:
             c.close()

@@ -30,7 +30,7 @@ from tests.api_helpers import (
     run_gripd,
     start_router,
     wait_alive,
-    wait_for,
+    wait_until,
     write_secrets,
 )
 from tests.daemon_helpers import reap
@@ -118,10 +118,13 @@ def test_liveliness_follows_a_killed_daemon(
             t0 = time.monotonic()
             for pid in d.pids():
                 os.kill(pid, signal.SIGKILL)
-            gone = wait_for(
-                lambda: [t for t, rig, up in seen if rig == "rig4" and not up], 30, "rig4 gone"
+            gone = wait_until(
+                lambda: [t for t, rig, up in seen if rig == "rig4" and not up], "rig4 gone", 30
             )[0]
-        assert sorted(c.rigs()) == list(RIGS)
+        # the fleet's three are still there; the first liveliness query after a peer
+        # vanished once came back empty at once (a loaded host, the router's routes being
+        # redone): the three must be seen again, not at the first query
+        wait_until(lambda: sorted(c.rigs()) == list(RIGS), "the fleet's three rigs seen", 30)
     finally:
         del sub
         c.close()
