@@ -61,13 +61,17 @@ typecheck: venv
 	cd build/typecheck && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p gripd
 
 # Random order (pytest-randomly), a new seed each run: no test may depend on another.
-# `make unit UNIT_SEED=N` repeats an order; plain `pytest` keeps the file order.
+# One pytest-xdist worker per CPU (at most 4): most tests wait on daemons, so on 2 CPUs
+# two workers cut the stage by about a third.  `make unit UNIT_SEED=N` repeats an order
+# (exactly with UNIT_JOBS=0: one process, no workers); plain `pytest` keeps the file order.
 ifndef UNIT_SEED
 UNIT_SEED := $(shell echo $$RANDOM)
 endif
+UNIT_JOBS ?= $(shell n=$$(nproc); [ $$n -gt 4 ] && n=4; echo $$n)
 unit: venv
-	@echo "unit: random order, --randomly-seed=$(UNIT_SEED) (make unit UNIT_SEED=$(UNIT_SEED) repeats it)"
-	$(BIN)/python -m pytest -q --ignore=tests/hil -p randomly --randomly-seed=$(UNIT_SEED)
+	@echo "unit: random order, --randomly-seed=$(UNIT_SEED), $(UNIT_JOBS) workers (make unit UNIT_SEED=$(UNIT_SEED) repeats it)"
+	$(BIN)/python -m pytest -q --ignore=tests/hil -p randomly --randomly-seed=$(UNIT_SEED) \
+	  -n $(UNIT_JOBS) --dist worksteal
 
 # Hardware-in-the-loop: gripd and the board emulator as two processes over vcan.  Natively
 # where this kernel can make vcan; otherwise inside the qemu VM of tests/hil/vm (kernel and
