@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 
 from gripd.config import Config
 from gripd.errors import DriverOpenError, OutputError
+from gripd.files import write_whole
 
 
 def torque_per_strain_nm(cfg: Config) -> float:
@@ -93,7 +92,7 @@ class Calibration:
 
 
 def save_offset(path: Path, offset_counts: float, gain_nm_per_count: float) -> None:
-    """Write the calibration file atomically (temp file, fsync, rename, fsync the folder).
+    """Write the calibration file whole, synced (gripd.files.write_whole).
 
     Never on the control thread: the I/O process calls it after a tare.
     """
@@ -104,20 +103,6 @@ def save_offset(path: Path, offset_counts: float, gain_nm_per_count: float) -> N
     }
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".calib-", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(payload, fh, indent=2)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        write_whole(path, json.dumps(payload, indent=2).encode(), sync=True)
     except OSError as exc:
         raise OutputError(f"cannot save calibration to {path}: {exc.strerror or exc}") from None

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from gripd.errors import OutputError
+from gripd.files import write_whole
 from gripd.ring import TICK_DTYPE
 
 #: the event the I/O side emits once a black box is on disk / could not be written
@@ -281,7 +282,8 @@ class BlackBox:
         }
         what = f"fault {ep.faults[0][0]} at tick {ep.fault_tick}"
         try:
-            _write_atomic(ep.path, self._encode(ep.path, rows, events, info))
+            ep.path.parent.mkdir(parents=True, exist_ok=True)
+            write_whole(ep.path, self._encode(ep.path, rows, events, info), sync=True)
         except (OSError, OutputError) as exc:
             why = getattr(exc, "strerror", None) or str(exc)
             return Outcome(FAILED, ep.path, f"{why}: black box of {what} not written ({ep.path})")
@@ -341,25 +343,6 @@ class BlackBox:
             return
         for _, _, q in files[: max(0, len(files) - self.keep_files)]:
             _remove(q)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """``data`` into ``path``, synced; the file appears whole or not at all."""
-    tmp = path.with_name(path.name + ".part")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view) :]
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except OSError:
-        _remove(tmp)
-        raise
 
 
 def _remove(path: Path) -> None:

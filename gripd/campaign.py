@@ -36,6 +36,7 @@ from typing import Any
 
 from gripd.config import Config, apply_overrides, config_hash, load_data, parse_override, validate
 from gripd.errors import ConfigError, GripdError, OutputError, UsageError
+from gripd.files import save_figure
 from gripd.recording import revision
 
 TABLE_JSONL = "campaign.jsonl"
@@ -255,12 +256,7 @@ def plot(rows: Sequence[dict[str, Any]], keys: Sequence[str], path: Path, title:
         axes.flat[0].legend(fontsize=6)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    try:
-        fig.savefig(path, dpi=90)
-    except OSError as exc:
-        raise OutputError(f"cannot write plot {path}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, Path(path), dpi=90)
 
 
 def _number(v: Any) -> bool:

@@ -39,6 +39,7 @@ from gripd.commands import Reply
 from gripd.control.sequence import FINAL_STEPS
 from gripd.errors import GripdError
 from gripd.faults import DISK_CLEAR, EVENT_KINDS, FaultRegistry
+from gripd.files import write_whole
 from gripd.ipc import Channels, Layout, SharedChannels
 from gripd.ring import FIELD_NAMES, Flags
 
@@ -618,9 +619,8 @@ class IoWorker:
         path = Path(out)
         try:
             # whole or not at all: a client waits for the file to exist, then reads it
-            part = path / ".summary.json.part"
-            part.write_text(json.dumps(_finite(summary), indent=2) + "\n", encoding="utf-8")
-            os.replace(part, path / "summary.json")
+            text = json.dumps(_finite(summary), indent=2) + "\n"
+            write_whole(path / "summary.json", text.encode())
             fig8(rows, events, path / "fig8.png", title="gripd run: grasp cycle")
         except (OSError, ValueError) as exc:
             self._say(f"gripd: cannot write the cycle's plot/summary: {exc}")

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from gripd.errors import OutputError
+from gripd.files import save_figure
 
 #: sequence events marked on every panel: (event name, label, colour)
 MARKS = (
@@ -97,11 +98,4 @@ def fig8(
         fig.suptitle(title)
     fig.tight_layout()
     # whole or not at all: a daemon stopped by a signal does not wait for its plot
-    part = Path(out).with_name(f".{Path(out).name}.part")
-    try:
-        fig.savefig(part, dpi=110, format=Path(out).suffix.lstrip(".").lower() or "png")
-        os.replace(part, out)
-    except OSError as exc:
-        raise OutputError(f"cannot write plot {out}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, Path(out), dpi=110)

@@ -43,6 +43,7 @@ from gripd.commands import Request
 from gripd.config import Config
 from gripd.drivers.base import Command, Driver, Measurement
 from gripd.errors import DriverIOError, GripdError, OutputError
+from gripd.files import save_figure
 from gripd.recording import Recording
 from gripd.ring import Flags, TickRing
 
@@ -364,12 +365,7 @@ def _plot(a: np.ndarray, b: np.ndarray, path: Path, title: str) -> None:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise OutputError(f"cannot write plot {path}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
+    save_figure(fig, Path(path), dpi=110)
 
 
 def report_text(result: ReplayResult, label: str) -> str:

@@ -399,7 +399,7 @@ def test_the_exit_inside_a_window_writes_what_arrived(tmp_path: Path) -> None:
 def test_a_full_disk_leaves_no_file_and_the_next_fault_is_written(tmp_path: Path) -> None:
     box = _box(tmp_path)
     name = file_name("estop", START_NS + 100 * 2_000_000)
-    (tmp_path / f"{name}.part").symlink_to("/dev/full")  # its writes fail with ENOSPC
+    (tmp_path / f".{name}.part").symlink_to("/dev/full")  # its writes fail with ENOSPC
     Pump(box).run(np.arange(0, 400), [_fault(100, "estop"), _fault(300, "estop")])
     failed, written = _drain(box)
     assert failed.name == FAILED and failed.detail.startswith("No space left on device"), failed

@@ -195,7 +195,7 @@ def test_the_saved_offset_is_written_atomically_and_read_back_at_open(tmp_path: 
     cfg = Config.model_validate({"driver": {"kind": "sim", "calibration": {"file": str(calib)}}})
     save_offset(calib, 123.5, 1e-6)
     assert json.loads(calib.read_text())["offset_counts"] == 123.5
-    assert not list(calib.parent.glob(".calib-*"))  # no temporary file left behind
+    assert not list(calib.parent.glob(".*.part"))  # no temporary file left behind
     d = SimDriver(cfg)
     d.open()
     assert d.calibration.offset_counts == 123.5

@@ -40,7 +40,8 @@ from typing import Any
 import numpy as np
 
 from gripd import blackbox
-from gripd.blackbox import WRITTEN, BlackBox, _write_atomic
+from gripd.blackbox import WRITTEN, BlackBox
+from gripd.files import write_whole
 from gripd.recording import RecordingWriter, read_recording
 from gripd.ring import TICK_DTYPE
 from tests.bench.common import write_json
@@ -143,7 +144,7 @@ def one_file(tmp: Path, runs: int) -> dict[str, Any]:
         t0 = time.perf_counter()
         data = _watched(functools.partial(box._encode, ep.path, rows, events, {}), busy)
         t1 = time.perf_counter()
-        _write_atomic(ep.path, data)
+        write_whole(ep.path, data, sync=True)
         t2 = time.perf_counter()
         built.append(t1 - t0)
         written.append(t2 - t1)
