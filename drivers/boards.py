@@ -245,13 +245,21 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         scratch: a latched BUS_ERROR, the decoder and the counters start anew, and the
         first SYNC asks the boards to clear their latched faults.  The calibration stays
         (it is not read again).  Not reopened: the link stays closed, every send fails
-        (BUS_ERROR) and the next ``reset`` tries again."""
+        (BUS_ERROR) and the next ``reset`` tries again.
+
+        It runs within a tick (the reset's handler, before the read): that tick's SYNC
+        went out on the old link and its mark may have come, so the tick's counter stays
+        (its command goes out with it, the boards take it) and no SYNC is sent again; the
+        readings that came before the reopen are dropped (the first fresh ones are the
+        reopened link's)."""
         self.recoveries += 1
         try:
             self._close()
         except (OSError, GripdError):
             pass  # what was left of the old link
+        tick = (self._counter, self._prev_counter, self._synced, self._marked)
         self._reset_state()
+        self._counter, self._prev_counter, self._synced, self._marked = tick
         try:
             self._open()
         except GripdError as exc:

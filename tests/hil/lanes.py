@@ -12,6 +12,7 @@ what the scenario's action wrote.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import threading
@@ -26,6 +27,7 @@ import can
 
 from gripd import config as config_mod
 from gripd.recording import Recording, read_recording
+from tests.api_helpers import free_port
 from tests.hil.procs import Launcher, Proc, load_json
 
 REPO = Path(__file__).resolve().parents[2]
@@ -51,6 +53,12 @@ GRIPD_STEPPED = (
     "loop.io_stall_s=15",
     "loop.ring_ticks=16384",
 )
+#: gripd's Zenoh API in a scenario that has one: a free loopback port, scouting off (the
+#: default), no authentication (the VM's loopback has no one else on it; tests/test_api.py
+#: covers it); deadlines, not expectations, for a VM whose ticks take 30-100 ms: the reply
+#: to a command (a reset waits for the reopened link's readings) and the lease after which
+#: a peer that said nothing is taken for gone
+API_SETS = ("api.auth.required=false", "api.command_timeout_s=60", "api.lease_s=10")
 
 
 def sets_args(items: Sequence[str]) -> list[str]:
@@ -67,7 +75,10 @@ class Run:
     cpu: int
     sets: tuple[str, ...]
     emu: Proc
+    launcher: Launcher
     gripd: Proc | None = None
+    #: gripd's Zenoh endpoint (scenarios with the API)
+    api_endpoint: str | None = None
     #: what the scenario's action measured (kill scenarios)
     notes: dict[str, Any] = field(default_factory=dict)
 
@@ -112,6 +123,8 @@ class Scenario:
     #: gripd on the stepped clock (GRIPD_STEPPED), else on the wall clock (the benchmark)
     stepped: bool = True
     emu_mode: str = "--lockstep"
+    #: gripd serves its Zenoh API (on Run.api_endpoint) for the action's clients
+    api: bool = False
 
 
 def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run:
@@ -119,8 +132,9 @@ def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run
     and CPU.  gripd records into the run's ``out`` folder (no --out: the cycle's plot would
     take minutes in the VM, and the metrics come from the recording)."""
     d = out_root / sc.name
-    for old in (d / "gripd.json", d / "emu.json", *(d / "out").glob("*")):
+    for old in (d / "gripd.json", d / "emu.json"):
         old.unlink(missing_ok=True)
+    shutil.rmtree(d / "out", ignore_errors=True)  # recordings, and blackbox/ in it
     channel = CHANNELS[sc.lane]
     emu = launcher.start(
         f"{sc.name}/emulate",
@@ -142,7 +156,9 @@ def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run
     )
     emu.wait_for_line("gripd emulate: serving", 300.0)
     stepped = GRIPD_STEPPED if sc.stepped else ()
-    gripd_sets = (*stepped, f"loop.cpu={cpu}", *sc.sets, *sc.gripd_sets)
+    endpoint = f"tcp/127.0.0.1:{free_port()}" if sc.api else None
+    api = (f"api.listen=[{endpoint}]", *API_SETS) if endpoint else ()
+    gripd_sets = (*stepped, f"loop.cpu={cpu}", *sc.sets, *api, *sc.gripd_sets)
     argv = [
         "run",
         "--config",
@@ -158,12 +174,13 @@ def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run
         f"recording.dir={d / 'out'}",
         "--stats-json",
         str(d / "gripd.json"),
-        "--no-api",
         "--no-status",
     ]
+    if not sc.api:
+        argv.append("--no-api")
     if sc.cycle:
         argv.append("--cycle")
-    run = Run(sc.name, d, channel, cpu, gripd_sets, emu)
+    run = Run(sc.name, d, channel, cpu, gripd_sets, emu, launcher, api_endpoint=endpoint)
     run.gripd = launcher.start(f"{sc.name}/gripd", argv, d / "gripd.log")
     return run
 

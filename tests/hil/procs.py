@@ -31,12 +31,14 @@ PRELOAD = [
     "gripd.drivers.socketcan",
     "gripd.recording",
     "gripd.api.server",
+    "gripd.gripctl",
     "foxglove",
 ]
 
 
-def _child(argv: list[str], log: str) -> None:
-    """Run one gripd command with stdout and stderr into ``log``; exit with its code.
+def _child(argv: list[str], log: str, program: str) -> None:
+    """Run one gripd (or gripctl) command with stdout and stderr into ``log``; exit with
+    its code.
 
     SCHED_BATCH (its threads inherit it): a woken process does not preempt the one
     that runs, so a stepped pair on one CPU switches twice per tick (gripd sends its
@@ -51,7 +53,10 @@ def _child(argv: list[str], log: str) -> None:
     os.close(fd)
     sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
     sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
-    from gripd.cli import main
+    if program == "gripctl":
+        from gripd.gripctl import main
+    else:
+        from gripd.cli import main
 
     code = main(argv)
     sys.stdout.flush()
@@ -60,7 +65,7 @@ def _child(argv: list[str], log: str) -> None:
 
 
 class Proc:
-    """One running gripd command."""
+    """One running gripd (or gripctl) command."""
 
     def __init__(self, name: str, argv: list[str], log: Path, process: BaseProcess) -> None:
         self.name = name
@@ -128,9 +133,12 @@ class Launcher:
         self.ctx.set_forkserver_preload(PRELOAD)
         self.procs: list[Proc] = []
 
-    def start(self, name: str, argv: list[str], log: Path) -> Proc:
+    def start(self, name: str, argv: list[str], log: Path, program: str = "gripd") -> Proc:
+        """``program``'s ``main(argv)`` (gripd or gripctl) in a process of its own."""
         log.parent.mkdir(parents=True, exist_ok=True)
-        process = self.ctx.Process(target=_child, args=(argv, str(log)), name=name, daemon=False)
+        process = self.ctx.Process(
+            target=_child, args=(argv, str(log), program), name=name, daemon=False
+        )
         process.start()
         proc = Proc(name, argv, log, process)
         self.procs.append(proc)

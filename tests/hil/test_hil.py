@@ -21,12 +21,16 @@ import can
 import numpy as np
 import pytest
 
+from gripd.drivers.base import SensorStatus
 from gripd.drivers.protocol import (
     ARM_CMD_ID,
     ARM_STATUS_ID,
+    SYNC_ID,
     BoardFault,
+    SyncFlags,
     decode_arm_cmd,
     decode_arm_status,
+    decode_sync,
 )
 from gripd.recording import Recording
 from gripd.ring import Flags
@@ -50,12 +54,16 @@ _ARM_FRESH = int(Flags.ARM_FRESH)
 _FINGER_FRESH = int(Flags.FINGER_FRESH)
 _BOTH_FRESH = _ARM_FRESH | _FINGER_FRESH
 _FAULT = int(Flags.FAULT)
+_BUS = int(SensorStatus.BUS_ERROR)
 _OVERRUN = int(Flags.OVERRUN)  # on the stepped clock: the wait for TICK_DONE timed out
 #: the boards' real-time backstop watchdog in the gripd-killed scenario (s), shorter than
 #: the default 30 s so the test waits less (it counts the time the emulator was awake, so
 #: a stalled VM does not trip it, but a gripd stalled on its own for that long before the
 #: kill would: the arm drives 0.2 s of plant time after the start, a short exposure)
 KILL_WATCHDOG_S = 5.0
+#: SYNCs without ESTOP the reset scenario waits for after `gripctl reset` answered, before
+#: it stops gripd: ticks of INACTIVE with the reopened link's readings
+AFTER_RESET_SYNCS = 20
 
 
 def cycle_plant_s(end_s: float) -> float:
@@ -115,6 +123,37 @@ def _kill_emulator_when_commanding(run: Run) -> None:
         sniff.close()
 
 
+def _reset_when_faulted(run: Run) -> None:
+    """Once gripd has faulted (its SYNCs carry ESTOP), `gripctl reset` in a process of its
+    own over gripd's Zenoh API; once it answered, AFTER_RESET_SYNCS more SYNCs without
+    ESTOP, then gripd and the emulator are stopped (SIGTERM)."""
+    assert run.gripd is not None and run.api_endpoint is not None
+    sniff = Sniffer(run.channel)
+
+    def estop(m: can.Message) -> bool:
+        return bool(decode_sync(m.data)[1] & SyncFlags.ESTOP)
+
+    try:
+        assert sniff.wait(SYNC_ID, estop, 600.0), "gripd never faulted"
+        ctl = run.launcher.start(
+            f"{run.name}/gripctl",
+            ["--connect", run.api_endpoint, "--timeout", "120", "--json", "reset"],
+            run.dir / "gripctl.log",
+            program="gripctl",
+        )
+        ctl.process.join(RUN_TIMEOUT_S)
+        assert ctl.process.exitcode == 0, (ctl.process.exitcode, ctl.tail())
+        out = [line for line in ctl.text().splitlines() if line.startswith("{")]
+        run.notes["reset_reply"] = json.loads(out[-1])
+        for _ in range(AFTER_RESET_SYNCS):
+            assert sniff.wait(SYNC_ID, lambda m: not estop(m), 120.0, new=True), "no SYNC"
+        assert run.gripd.stop(120.0) == 0, run.gripd.tail()
+        assert run.emu.stop() == 0, run.emu.tail()
+    finally:
+        sniff.close()
+    (run.dir / "notes.json").write_text(json.dumps(run.notes), encoding="utf-8")
+
+
 # --------------------------------------------------------------------------- scenarios
 
 #: the determinism check: one short run with a bit of everything, twice
@@ -159,13 +198,17 @@ SCENARIOS: tuple[Scenario, ...] = (
         ),
         cycle=False,
     ),
+    # the bus-off's restart at once (the kernel's restart-ms, systemd/80-can0.network):
+    # with the fault policy only the latch holds the fault, and `gripctl reset` clears it
     Scenario(
         "bus_fault",
         0,
-        DRIVING_S + 0.06,
+        60.0,
         sets=SHORT_CYCLE,
         gripd_sets=("driver.bus_off_policy=fault",),
         emu_args=("--bus-off-at", f"{DRIVING_S}", "--bus-off-duration", "0"),
+        action=_reset_when_faulted,
+        api=True,
     ),
     Scenario(
         "bus_off_silent",
@@ -358,17 +401,51 @@ def test_error_frames_bus_off_and_short_losses_are_counted_and_recovered(lanes: 
     assert np.all(rows["sensor_status"] == 0)
 
 
-def test_bus_off_with_the_fault_policy_faults_on_its_tick_and_zeroes(lanes: Lanes) -> None:
+def test_bus_off_with_the_fault_policy_latches_until_gripctl_reset_reopens_the_link(
+    lanes: Lanes,
+) -> None:
+    """The fault policy: the bus-off faults the rig on its tick (zero commanded) and its
+    BUS_ERROR stays latched after the bus restarted (the readings come, the rig stays in
+    FAULT), until a `gripctl reset` over the Zenoh API reopens the link (Driver.recover)
+    on the tick its query came, r.  That tick's readings came on the old link: dropped.
+    Tick r+1's SYNC is the first on the new socket (with CLEAR_FAULTS, the boards'
+    re-arm), its readings are fresh and show no cause: the reply comes on it, the rig
+    INACTIVE from then on with every reading fresh.  r is whenever the client's query
+    came (host speed); what follows is counted from it."""
     run = lanes.result("bus_fault")
-    g = run.gripd_stats()
+    g, e = run.gripd_stats(), run.emu_stats()
     stepped_cleanly(g)
-    assert g["faults"]["faults"][0]["code"] == "bus_error", g["faults"]
-    assert g["driver"]["bus"]["bus_error_latched"] and g["driver"]["bus"]["bus_off_events"] == 1
-    rows = ticks_of(run.recording())
+    rec = run.recording()
+    rows = ticks_of(rec)
     f = first_fault(rows)
     assert rows["tick"][f] == DRIVING_TICK  # the bus-off frame came before that tick's mark
-    assert np.all(rows["arm_voltage_v"][f:] == 0.0) and np.all(rows["finger_voltage_v"][f:] == 0.0)
     assert rows["arm_voltage_v"][f - 1] > DRIVING_V  # it was driving the tick before
+    reply = run.notes["reset_reply"]
+    r = next(round(ev["t_s"] / PERIOD_S) for ev in rec.events if ev["name"] == "link_reopened")
+    inactive = reply["applied_tick"]
+    figures = {"fault": f, "reset": r, "inactive": inactive, "last": int(rows["tick"][-1])}
+    (run.dir / "reset_ticks.json").write_text(json.dumps({**figures, "reply": reply}))
+    print(f"bus_fault: {figures}")
+    assert reply["ok"] and reply["mode"] == "inactive" and reply["link"] == "reopened", reply
+    assert f < r and inactive == r + 1, figures
+    mode, flags, status = rows["mode"], rows["flags"], rows["sensor_status"]
+    assert np.all(mode[f:inactive] == int(Mode.FAULT)) and np.all(flags[f:inactive] & _FAULT)
+    # latched: the boards answered all along (the bus restarted at once), BUS_ERROR stayed
+    assert np.all((flags[f:r] & _BOTH_FRESH) == _BOTH_FRESH) and np.all(status[f:r] == _BUS)
+    assert (flags[r] & _BOTH_FRESH) == 0 and status[r] == 0  # the old link's readings dropped
+    assert np.all(mode[inactive:] == int(Mode.INACTIVE)) and not np.any(flags[inactive:] & _FAULT)
+    assert len(rows) - inactive >= AFTER_RESET_SYNCS // 2, figures
+    assert np.all((flags[inactive:] & _BOTH_FRESH) == _BOTH_FRESH)
+    assert np.all(status[inactive:] == 0)
+    assert np.all(rows["arm_voltage_v"][f:] == 0.0) and np.all(rows["finger_voltage_v"][f:] == 0.0)
+    assert [x["code"] for x in g["faults"]["faults"]] == ["bus_error"], g["faults"]
+    bus = g["driver"]["bus"]
+    assert not bus["bus_error_latched"] and bus["state"] == "active", bus
+    assert (g["driver"]["recoveries"], g["driver"]["recover_failures"]) == (1, 0), g["driver"]
+    # the reopen kept the tick's counter: the boards saw no gap, took every command
+    assert e["syncs"]["resyncs"] == 0 and e["syncs"]["gaps"] == 0, e["syncs"]
+    trips = [t for t in e["watchdog_trips"] if t["plant_t_s"] < rows["t_s"][-1]]
+    assert trips == [], trips  # (the backstop may fire once gripd is gone)
 
 
 def test_a_silent_bus_off_with_the_recover_policy_is_a_bus_error_while_it_lasts(
