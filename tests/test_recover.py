@@ -25,9 +25,11 @@ from gripd import config as config_mod
 from gripd.commands import Request
 from gripd.drivers.framing import DELIMITER, StreamDecoder, encode_frame
 from gripd.drivers.protocol import (
+    ARM_CMD_ID,
     ENCODER_ID,
     STRAIN_ID,
     SYNC_ID,
+    decode_arm_cmd,
     decode_sync,
     encode_encoder,
     encode_strain,
@@ -52,6 +54,9 @@ class Board:
         os.set_blocking(self.master, False)
         self.decoder = StreamDecoder()
         self.code = 0
+        #: the counters of the SYNCs and ARM_CMDs this board read, in order
+        self.syncs: list[int] = []
+        self.commands: list[int] = []
         link.unlink(missing_ok=True)
         link.symlink_to(self.tty)
 
@@ -65,8 +70,11 @@ class Board:
                 continue
             sent = 0
             for arbitration_id, data in self.decoder.feed(os.read(self.master, 4096)):
+                if arbitration_id == ARM_CMD_ID:
+                    self.commands.append(decode_arm_cmd(data)[2])
                 if arbitration_id == SYNC_ID:
                     counter, _flags = decode_sync(data)
+                    self.syncs.append(counter)
                     sent += os.write(
                         self.master,
                         DELIMITER
@@ -176,10 +184,18 @@ def test_a_port_that_vanishes_and_returns_is_reopened_by_reset(tmp_path: Path) -
         r.tick(answer=False)
         assert len(r.replies) == n and r.sup.mode is Mode.FAULT
         assert len(r.events("link_reopened")) == 1
+        reset_tick = r.k - 1
         r.tick(2)
         assert len(r.replies) == n + 1, "the reset was not answered"
         rep = r.replies[-1]
         assert rep["ok"] and rep["mode"] == "inactive" and rep["link"] == "reopened", rep
+        assert rep["applied_tick"] == reset_tick + 1  # the reopened port's first readings
+        # the reset's tick kept its counter: its command went out on the new port with
+        # it, and no SYNC but the next ticks' (the boards take one command per SYNC)
+        board = r.board
+        assert board is not None
+        assert board.commands[0] == reset_tick & 0xFF, board.commands
+        assert board.syncs[:2] == [(reset_tick + 1) & 0xFF, (reset_tick + 2) & 0xFF]
         assert r.sup.mode is Mode.INACTIVE and r.sup.faults.active == []
         h = r.driver.health()
         assert (h["recoveries"], h["recover_failures"]) == (2, 1)

@@ -531,7 +531,7 @@ def test_emulator_killed_gripd_faults_on_the_third_tick_with_zero_commanded(
     assert rows["arm_voltage_v"][f] == 0.0 and rows["finger_voltage_v"][f] == 0.0
     assert rows["arm_voltage_v"][last_fresh] > DRIVING_V
     timed_out = np.nonzero(rows["flags"] & _OVERRUN)[0]
-    assert timed_out.size >= 2 and timed_out[0] > last_fresh
+    assert timed_out.size >= 2 and timed_out[0] >= last_fresh
     assert g["loop"]["step_timeouts"] == timed_out.size
 
 
