@@ -13,12 +13,14 @@ Start-up order matters:
 
 Whatever ends the loop (SIGTERM/SIGINT, ``--duration``, an exception), the
 ``finally`` writes zero volts through the driver and closes it, then tells
-the I/O process to drain the rings and close the recording, and writes
-``--stats-json``.
+the I/O process (back at the control process's nice) to drain the rings and
+close the recording; while it does, the loop's figures are gathered; once it
+has exited, ``--stats-json`` is written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -93,11 +95,14 @@ class _IoHandle:
             return self.proc.is_alive()
         return self.thread is not None and self.thread.is_alive()
 
-    def shutdown(self, timeout_s: float, hurry: bool = False) -> bool:
-        """Ask the worker to drain and stop; True when it finished in time.
+    def stop(self, timeout_s: float, hurry: bool = False) -> None:
+        """Ask the worker to drain and stop (:meth:`wait` for it), at the control
+        process's own priority.
 
         ``hurry`` (a signal stopped gripd): the worker does not wait for a cycle's plot.
         """
+        if self.proc is not None and self.proc.pid is not None:
+            _renice(self.proc.pid, os.getpriority(os.PRIO_PROCESS, 0))
         # after every event still waiting for room in the ring: the worker stops at it
         stop = json.dumps(
             {"seq": -1, "t_s": 0.0, "kind": "internal", "name": "shutdown", "hurry": hurry}
@@ -112,6 +117,9 @@ class _IoHandle:
             self.wake.poke()
             time.sleep(0.005)
         self.wake.poke()
+
+    def wait(self, timeout_s: float) -> bool:
+        """After :meth:`stop`: True when the worker finished within ``timeout_s``."""
         done = True
         if self.proc is not None:
             self.proc.join(timeout_s)
@@ -126,6 +134,23 @@ class _IoHandle:
             self.shared.close()
         self.wake.close()
         return done
+
+
+def _renice(pid: int, nice: int) -> None:
+    """Every thread of process ``pid`` to ``nice`` (Linux keeps a nice per thread).
+
+    The I/O process runs at ``IoSpec.nice`` beside the loop; once the loop has stopped
+    nothing is left to yield to, and at nice 10 its exit waited for a busy host's CPU.
+    Lowering a nice needs CAP_SYS_NICE or RLIMIT_NICE (gripd.service: LimitNICE=20);
+    without either, nothing changes.
+    """
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return
+    for tid in tids:
+        with contextlib.suppress(OSError, ValueError):
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
 
 
 #: loop stop reasons that are the I/O side's failure: exit 1 (systemd restarts gripd)
@@ -272,11 +297,26 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
         _zero_and_close(driver)
         timing["zero"] = time.perf_counter()
         sd.stopping(f"stopping: {reason}")
-        io_ok = io.shutdown(IO_JOIN_S, hurry=reason == "signal") if io is not None else True
-        timing["closed"] = time.perf_counter()
+        if io is not None:
+            io.stop(IO_JOIN_S, hurry=reason == "signal")
+        # the loop's figures (~10 ms of histogram walks) while the I/O process drains
+        # and closes (on the other CPU), off the path from the signal to the exit
+        stats = None
         if opts.stats_json is not None and loop is not None and sup is not None:
-            lost = io.events.lost if io is not None else 0
-            _write_stats(opts, cfg, loop, sup, driver, rt, reason, io_ok, lost)
+            stats = _stats(cfg, loop, sup, driver, rt, reason)
+        io_ok = io.wait(IO_JOIN_S) if io is not None else True
+        timing["closed"] = time.perf_counter()
+        if stats is not None:
+            assert opts.stats_json is not None
+            stats["io_closed_cleanly"] = io_ok
+            stats["shutdown"] = {
+                f"{k}_after_signal_s": timing[k] - timing["signal"]
+                for k in ("zero", "closed")
+                if "signal" in timing and k in timing
+            }
+            stats["events_lost"] = io.events.lost if io is not None else 0
+            stats["cycle"] = _cycle_summary(opts.out_dir)
+            _write_stats(opts.stats_json, stats)
         sd.close()
     if reason != "signal" and exit_code:
         print(f"gripd: {reason}", file=sys.stderr)
@@ -367,25 +407,12 @@ def _add_hooks(
     return health
 
 
-def _write_stats(
-    opts: RunOptions,
-    cfg: Config,
-    loop: ControlLoop,
-    sup: Supervisor,
-    driver: Driver,
-    rt: RealtimeReport,
-    reason: str,
-    io_ok: bool,
-    events_lost: int,
-) -> None:
-    assert opts.stats_json is not None
-    cycle: Any = None
-    if opts.out_dir is not None and (opts.out_dir / "summary.json").exists():
-        try:
-            cycle = json.loads((opts.out_dir / "summary.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            cycle = None
-    stats = {
+def _stats(
+    cfg: Config, loop: ControlLoop, sup: Supervisor, driver: Driver, rt: RealtimeReport, reason: str
+) -> dict[str, Any]:
+    """``--stats-json`` but what the I/O process's exit tells (``io_closed_cleanly``,
+    ``shutdown``, ``events_lost``, ``cycle``: :func:`run_daemon` adds them)."""
+    return {
         "rig": cfg.rig.name,
         "reason": reason,
         "mode": sup.mode.name.lower(),
@@ -393,20 +420,23 @@ def _write_stats(
         "loop": loop.stats(),
         "realtime": rt.as_dict(),
         "driver": driver.health(),
-        "io_closed_cleanly": io_ok,
-        "shutdown": {
-            f"{k}_after_signal_s": timing[k] - timing["signal"]
-            for k in ("zero", "closed")
-            if "signal" in timing and k in timing
-        },
         "events": sup.events,
-        "events_lost": events_lost,
-        "cycle": cycle,
     }
+
+
+def _cycle_summary(out_dir: Path | None) -> Any:
+    """The cycle's summary.json, written by the I/O process (None without one)."""
+    if out_dir is None or not (out_dir / "summary.json").exists():
+        return None
     try:
-        opts.stats_json.parent.mkdir(parents=True, exist_ok=True)
-        opts.stats_json.write_text(
-            json.dumps(stats, indent=2, default=str) + "\n", encoding="utf-8"
-        )
+        return json.loads((out_dir / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _write_stats(path: Path, stats: dict[str, Any]) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(stats, indent=2, default=str) + "\n", encoding="utf-8")
     except OSError as exc:
-        print(f"gripd: cannot write {opts.stats_json}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"gripd: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)

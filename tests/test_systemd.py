@@ -232,6 +232,7 @@ def test_unit_key_decisions() -> None:
     assert unit_value("Service", "RestrictRealtime") == "no"
     assert int(unit_value("Service", "LimitRTPRIO")) >= 80
     assert unit_value("Service", "LimitMEMLOCK") == "infinity"
+    assert unit_value("Service", "LimitNICE") == "20"  # the I/O process back to nice 0
     assert unit_value("Service", "CapabilityBoundingSet") == ""
     assert unit_value("Service", "NoNewPrivileges") == "yes"
     assert unit_value("Service", "ProtectSystem") == "strict"
