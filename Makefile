@@ -61,8 +61,8 @@ typecheck: venv
 	cd build/typecheck && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml -p gripd
 
 # Random order (pytest-randomly), a new seed each run: no test may depend on another.
-# One pytest-xdist worker per CPU (at most 4): most tests wait on daemons, so on 2 CPUs
-# two workers cut the stage by about a third.  `make unit UNIT_SEED=N` repeats an order
+# One pytest-xdist worker per CPU (at most 4): most tests wait on daemons (serially the
+# stage kept one of this host's 2 CPUs 70 % busy).  `make unit UNIT_SEED=N` repeats an order
 # (exactly with UNIT_JOBS=0: one process, no workers); plain `pytest` keeps the file order.
 ifndef UNIT_SEED
 UNIT_SEED := $(shell echo $$RANDOM)

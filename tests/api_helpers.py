@@ -25,7 +25,7 @@ from typing import Any
 from gripd.api.client import Client
 from gripd.api.zconfig import ClientOptions
 from gripd.errors import ApiError
-from tests.daemon_helpers import children, reap, set_on_exit
+from tests.daemon_helpers import LOADED_HOST, children, reap, set_on_exit
 
 REPO = Path(__file__).resolve().parent.parent
 GRIPCTL = [sys.executable, "-m", "gripd.gripctl"]
@@ -236,6 +236,7 @@ def gripd_api(
         f"api.auth.users_file={secrets.users_file}",
         "api.auth.operators=[operator,rig-beta]",
         "api.auth.viewers=[viewer]",
+        *LOADED_HOST,
         *(() if realtime else CHEAP_LOOP),
         *sets,
     ]

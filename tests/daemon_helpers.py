@@ -94,6 +94,13 @@ class Daemon:
         self.messages.append((time.monotonic(), data))
 
 
+#: every test daemon's setting for a busy host, before the test's own: the I/O process
+#: (nice 10) can go without a CPU for seconds at a load of 8-10 (a fresh clone's suite
+#: beside other work once faulted io_stalled at the default 3 s); the stall's own tests
+#: set theirs after it.  Ring of 8192 ticks: 16.4 s of rows, more than this + 0.5 s
+LOADED_HOST = ("loop.io_stall_s=15",)
+
+
 @contextmanager
 def gripd_run(
     tmp: Path,
@@ -127,7 +134,7 @@ def gripd_run(
         "--no-api",
         *extra,
     ]
-    for s in sets:
+    for s in (*LOADED_HOST, *sets):
         args += ["--set", s]
     if duration_s is not None:
         args += ["--duration", str(duration_s)]
