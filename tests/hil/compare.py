@@ -9,12 +9,16 @@ time), and the events (time, kind, name, detail) equal but those the I/O side an
 when it has written a file (:data:`WALL_EVENTS`: when that is, and the file's name, are
 wall-clock).  Scenarios whose end is a
 wall-clock moment by design (``kill_*``: a process is killed when a frame shows on
-the bus) are left out.  Prints one line per scenario; exit 1 on any difference.
+the bus) are left out, and those where an outside client's command arrives when it
+arrives (:data:`CLIENT_MOMENTS`: ``bus_fault``'s `gripctl reset`) are compared up to
+the first of the two runs' moments.  Prints one line per scenario; exit 1 on any
+difference.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -30,6 +34,23 @@ COMPARED = tuple(name for name in FIELD_NAMES if name not in WALL_COLUMNS)
 #: events whose tick and detail are wall-clock: the black box's file, written by the I/O
 #: side after the episode and announced through the control thread's next tick
 WALL_EVENTS = frozenset({blackbox.WRITTEN, blackbox.FAILED})
+#: scenarios where a client's command arrives at a wall-clock moment, and the event that
+#: marks its tick: the runs are the same tick by tick before it
+CLIENT_MOMENTS = {"bus_fault": "link_reopened"}
+
+
+def until(r: Recording, t_s: float) -> Recording:
+    """The recording's ticks and events before control time ``t_s``."""
+    return dataclasses.replace(
+        r,
+        rows=r.rows[r.rows["t_s"] < t_s],
+        events=[e for e in r.events if e.get("t_s", 0.0) < t_s],
+    )
+
+
+def moment(r: Recording, name: str) -> float:
+    """Control time of the first event ``name`` (infinity without one)."""
+    return min((float(e["t_s"]) for e in r.events if e.get("name") == name), default=np.inf)
 
 
 def differences(a: Recording, b: Recording) -> list[str]:
@@ -92,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
             bad += 1
             continue
         ra, rb = read_recording(pa), read_recording(pb)
+        upto = ""
+        if name in CLIENT_MOMENTS:
+            t_s = min(moment(ra, CLIENT_MOMENTS[name]), moment(rb, CLIENT_MOMENTS[name]))
+            ra, rb = until(ra, t_s), until(rb, t_s)
+            upto = f" up to {CLIENT_MOMENTS[name]} at {t_s:g} s (a client's command)"
         diff = differences(ra, rb)
         compared += 1
         if diff:
@@ -100,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             for line in diff:
                 print(f"  {line}")
         else:
-            print(f"{name}: identical, {len(ra.rows)} ticks, {len(ra.events)} events")
+            print(f"{name}: identical{upto}, {len(ra.rows)} ticks, {len(ra.events)} events")
     print(
         f"{compared} scenarios compared on {len(COMPARED)} columns "
         f"({', '.join(COMPARED)}) and the events; left out: {', '.join(WALL_COLUMNS)}"
