@@ -805,22 +805,31 @@ class Recorder:
 
     def _retain(self) -> None:
         """Delete the oldest files of this folder's recordings beyond the limits; the file
-        being written counts, and is never deleted."""
+        being written counts, and is never deleted.
+
+        This run's parts go by their number, after every other file of the prefix (earlier
+        runs, oldest modified first). A part's mtime does not order it: the filesystem's
+        coarse timestamps make parts written within one kernel tick equal, and the wall clock
+        can step back."""
         p = self.policy
         if self._base is None or (p.keep_files is None and p.keep_mb is None):
             return
         prefix = self._base.name.split("-", 1)[0]
         folder = self._base.parent
+        current = self._file.path if self._file is not None else None
+        ours = {path: i for i, path in enumerate([*self.files, current])}
         try:
-            files = [
-                (q.stat().st_mtime_ns, q.stat().st_size, q)
+            files = sorted(
+                (
+                    (1, ours[q], "") if q in ours else (0, q.stat().st_mtime_ns, q.name),
+                    q.stat().st_size,
+                    q,
+                )
                 for q in folder.iterdir()
                 if q.name.startswith(prefix) and q.suffix == ".mcap"
-            ]
+            )
         except OSError:
             return
-        current = self._file.path if self._file is not None else None
-        files.sort()
         total = sum(size for _, size, _ in files)
         count = len(files)
         for _, size, q in files:

@@ -7,6 +7,8 @@ every tick exactly once, with each event in the file of its tick.
 from __future__ import annotations
 
 import json
+import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -117,6 +119,8 @@ def test_one_file_per_grasp_cycle_with_its_events(tmp_path: Path) -> None:
 def test_retention_keeps_the_newest_files(tmp_path: Path) -> None:
     old = tmp_path / "recording-old.mcap"  # an earlier run's file, same prefix: counted
     old.write_bytes(b"x" * 1000)
+    later = time.time() + 86_400  # modified "tomorrow": the clock has stepped back since
+    os.utime(old, (later, later))
     other = tmp_path / "notes.mcap"  # not a recording of ours: left alone
     other.write_bytes(b"x")
     rec = _recorder(tmp_path, split_s=1.0, keep_files=3)
@@ -125,6 +129,23 @@ def test_retention_keeps_the_newest_files(tmp_path: Path) -> None:
     assert left == ["notes.mcap", "recording-0007.mcap", "recording-0008.mcap",
                     "recording-0009.mcap"]  # fmt: skip
     assert len(rec.files) == 10
+
+
+def test_retention_orders_this_runs_parts_by_number_not_by_mtime(tmp_path: Path) -> None:
+    # CI, stop 17: parts closed within one kernel tick have equal mtimes (the filesystem's
+    # timestamps are coarse), the tie went by size, and part 7 was deleted before part 6.
+    # Here every closed part is dated the same moment after each batch, later than the part
+    # just closed: ordered by mtime, the newest part would go first.
+    rec = _recorder(tmp_path, split_s=1.0, keep_files=3)
+    moment = time.time() + 86_400
+    for first in range(0, 5000, 25):
+        rec.add_rows(_rows(first, 25))
+        for part in rec.files:
+            if part.exists():
+                os.utime(part, (moment, moment))
+    rec.close()
+    left = sorted(p.name for p in tmp_path.glob("*.mcap"))
+    assert left == ["recording-0007.mcap", "recording-0008.mcap", "recording-0009.mcap"]
 
 
 def test_retention_by_total_size(tmp_path: Path) -> None:
