@@ -27,12 +27,12 @@ from gripd.drivers.protocol import (
     encode_sync,
 )
 from gripd.sim.rig import SimRig
-from gripd.simulate import supervise
 from gripd.supervisor import Mode
 from tests.wire_helpers import (
     EmulatorPeer,
     RawHost,
     SerialHost,
+    SteppedRig,
     arm_status,
     by_id,
     can_pair,
@@ -180,45 +180,28 @@ def test_gripd_sends_estop_in_every_sync_while_faulted_and_rearms_on_reset(pair:
     """gripd's driver and supervisor against the emulator (lock-step, in a thread)."""
     with pair() as (driver, peer):  # type: ignore[operator]
         assert isinstance(driver, BoardDriver) and isinstance(peer, EmulatorPeer)
-        emu = peer.emu
-        sup, _ring, _events = supervise(driver.cfg, driver, 256)
-        driver.open()
-        k = 0
-
-        def tick() -> None:
-            nonlocal k
-            peer.exchange(driver, k)
-            sent, handled = driver.tx_frames, emu.frames_done
-            sup.tick(k)
-            n = driver.tx_frames - sent
-            assert emu.wait_for(lambda e: e.frames_done >= handled + n)
-            k += 1
-
-        while sup.mode is not Mode.INACTIVE:
-            tick()
+        rig = SteppedRig(driver, peer)
+        emu, sup = rig.emu, rig.sup
+        rig.until(lambda: sup.mode is Mode.INACTIVE)
         sup.commands.put(Request("activate"))
         sup.commands.put(Request("move", {"position_rad": 0.3, "duration_s": 0.5}))
-        for _ in range(40):
-            tick()
+        rig.tick(40)
         assert sup.mode is Mode.ACTIVE and emu.arm.applied_mv != 0
         syncs = emu.syncs
         sup.fault("estop", "test")
-        for _ in range(20):
-            tick()
+        rig.tick(20)
         for board in (emu.arm, emu.finger):
             assert board.faults & BoardFault.ESTOP_ACTIVE and board.applied_mv == 0
         assert driver.health()["estop"] and emu.syncs == syncs + 20
-        reply: list[object] = []
-        sup.commands.put(Request("reset", reply=reply.append))
-        tick()  # the reset: its command goes out without ESTOP ...
-        assert reply and sup.mode is Mode.INACTIVE
+        rig.send("reset")
+        rig.tick()  # the reset: its command goes out without ESTOP ...
+        assert rig.replies and sup.mode is Mode.INACTIVE
         assert emu.arm.faults & BoardFault.ESTOP_ACTIVE
-        tick()  # ... and the next SYNC carries CLEAR_FAULTS: re-armed
+        rig.tick()  # ... and the next SYNC carries CLEAR_FAULTS: re-armed
         assert not emu.arm.faults & BoardFault.ESTOP_ACTIVE and not driver.health()["estop"]
         sup.commands.put(Request("activate"))
         sup.commands.put(Request("move", {"position_rad": 0.0, "duration_s": 0.5}))
-        for _ in range(10):
-            tick()
+        rig.tick(10)
         assert emu.arm.applied_mv != 0 and emu.arm.watchdog_trips == 0
 
 

@@ -24,6 +24,7 @@ from typing import Any, TypeVar
 import can
 
 from gripd import config as config_mod
+from gripd.commands import Request
 from gripd.config import Config
 from gripd.drivers.base import Command, Driver, Measurement
 from gripd.drivers.boards import BoardDriver
@@ -352,6 +353,41 @@ def cycle_figures(rows: Any, events: list[dict[str, Any]], cfg: Config) -> dict[
 
 
 # --------------------------------------------------------------------------- raw hosts
+
+
+class SteppedRig:
+    """A supervisor on a board driver against the emulator (lock-step, in a thread),
+    ticked by the test on the stepped clock: the tick's SYNC and answer, the supervisor's
+    tick, and the emulator has handled the tick's commands before the next one."""
+
+    def __init__(self, driver: BoardDriver, peer: EmulatorPeer) -> None:
+        self.driver = driver
+        self.emu = peer.emu
+        self.peer = peer
+        self.sup, self.ring, self.events = supervise(driver.cfg, driver, 1 << 12)
+        driver.open()
+        self.k = 0
+        self.replies: list[dict[str, Any]] = []
+
+    def tick(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.peer.exchange(self.driver, self.k)
+            sent, handled = self.driver.tx_frames, self.emu.frames_done
+            self.sup.tick(self.k)
+            due = handled + self.driver.tx_frames - sent
+            assert self.emu.wait_for(lambda e, due=due: e.frames_done >= due, WAIT_S)
+            self.k += 1
+
+    def until(self, done: Callable[[], bool], limit: int = 5000) -> int:
+        """Tick until ``done()`` holds after a tick; the ticks it took."""
+        for n in range(1, limit + 1):
+            self.tick()
+            if done():
+                return n
+        raise AssertionError(f"not within {limit} ticks")
+
+    def send(self, verb: str, **args: Any) -> None:
+        assert self.sup.commands.put(Request(verb, args, reply=self.replies.append))
 
 
 class RawHost:
