@@ -445,6 +445,19 @@ class EmulatorFaults(_Section):
     #: from this time on the board repeats its last ENCODER / STRAIN frame (old counter)
     freeze_arm_after_s: NonNeg | None = None
     freeze_finger_after_s: NonNeg | None = None
+    #: a board's command range (V) narrower than the protocol's (±10 V arm, ±0.3 V finger):
+    #: a command beyond it is rejected (output 0 V, CMD_OUT_OF_RANGE latched until
+    #: CLEAR_FAULTS), as by a board of another build than limits.*_voltage_v expects
+    arm_range_v: Annotated[float, Field(gt=0, le=10)] | None = None
+    finger_range_v: Annotated[float, Field(gt=0, le=0.3)] | None = None
+    #: from board_fault_at_s on, board_fault_board reports a fault of its own, output 0 V:
+    #: overtemp (latched: CLEAR_FAULTS clears it once its cause is gone), supply_fault or
+    #: amp_fault (shown while their cause lasts; CLEAR_FAULTS does not clear them)
+    board_fault: Literal["overtemp", "supply_fault", "amp_fault"] | None = None
+    board_fault_at_s: NonNeg = 0.0
+    #: how long its cause lasts (none: for good, until the board's power is cycled)
+    board_fault_s: NonNeg | None = None
+    board_fault_board: Literal["arm", "finger"] = "arm"
     seed: Annotated[int, Field(ge=0)] = 0
 
 

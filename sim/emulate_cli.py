@@ -62,6 +62,17 @@ _FAULT_FLAGS: tuple[tuple[str, str, str, str], ...] = (
     ("--bus-off-duration", "bus_off_s", "S", "silence after the bus-off, then restart"),
     ("--freeze-arm-after", "freeze_arm_after_s", "S", "repeat the last ENCODER frame from S"),
     ("--freeze-finger-after", "freeze_finger_after_s", "S", "repeat the last STRAIN frame from S"),
+    ("--arm-range", "arm_range_v", "V", "the arm board rejects commands beyond +-V"),
+    ("--finger-range", "finger_range_v", "V", "the finger board rejects commands beyond +-V"),
+    (
+        "--board-fault",
+        "board_fault",
+        "KIND",
+        "a board reports a fault of its own: overtemp, supply_fault or amp_fault",
+    ),
+    ("--board-fault-at", "board_fault_at_s", "S", "from S (default 0)"),
+    ("--board-fault-duration", "board_fault_s", "S", "its cause lasts S (default: for good)"),
+    ("--board-fault-board", "board_fault_board", "B", "which board: arm (default) or finger"),
     ("--fault-seed", "seed", "N", "seed of the random knobs"),
 )
 

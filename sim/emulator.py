@@ -10,7 +10,8 @@ docs/protocol.md:
   counter of the newest SYNC and the first command for it (a second one, or one
   for an older SYNC, is ignored and counted: only an ENABLE=0 is still obeyed,
   as a stop), voltage inside the board's range (else the output goes to 0 V and
-  ``CMD_OUT_OF_RANGE`` latches until ``CLEAR_FAULTS``);
+  ``CMD_OUT_OF_RANGE`` latches until ``CLEAR_FAULTS``; ``arm_range_v`` and
+  ``finger_range_v`` narrow a board's range);
 * each board has its own command watchdog, fed only by a SYNC followed by its
   valid command: none for ``watchdog_s`` -> output 0 V, ``WATCHDOG_TRIPPED`` (in
   *_STATUS at once and in every sensor frame), latched until a valid ``ENABLE=0``
@@ -43,7 +44,9 @@ lock-step, real time in wall-clock mode):
 Fault knobs (``emulator.faults``, :class:`~gripd.config.EmulatorFaults`) drop,
 delay or damage sensor frames (each drawn from one seeded generator, frame by
 frame), freeze a sensor (its last frame is repeated with its old counter), stop
-answering, and on CAN send error frames and a bus-off.  ``stats()``
+answering, make a board report a fault of its own (``board_fault``: OVERTEMP, latched
+until a ``CLEAR_FAULTS`` once its cause is gone; SUPPLY_FAULT or AMP_FAULT, shown while
+their cause lasts), and on CAN send error frames and a bus-off.  ``stats()``
 (``--stats-json`` at exit) reports what was applied, every watchdog trip with
 its latency, and every counter.  ``serve_once`` runs one service round, for
 tests that drive the emulator on an injected clock.
@@ -131,8 +134,19 @@ _SYNC_ESTOP: Final = int(SyncFlags.ESTOP)
 _SYNC_CLEAR: Final = int(SyncFlags.CLEAR_FAULTS)
 _DISARMED: Final = int(BoardFault.WATCHDOG_TRIPPED | BoardFault.ESTOP_ACTIVE)
 _INHIBIT: Final = int(BOARD_OUTPUT_INHIBIT)
-#: what CLEAR_FAULTS clears; ESTOP_ACTIVE too when the same SYNC has no ESTOP (the re-arm)
-_CLEARABLE: Final = int(BoardFault.CMD_OUT_OF_RANGE | BoardFault.RESET_OCCURRED)
+#: what CLEAR_FAULTS clears (OVERTEMP only once its cause is gone); ESTOP_ACTIVE too when
+#: the same SYNC has no ESTOP (the re-arm)
+_CLEARABLE: Final = int(
+    BoardFault.CMD_OUT_OF_RANGE | BoardFault.RESET_OCCURRED | BoardFault.OVERTEMP
+)
+#: faults shown while their cause lasts, whatever CLEAR_FAULTS says
+_LIVE: Final = int(BoardFault.SUPPLY_FAULT | BoardFault.AMP_FAULT)
+#: emulator.faults.board_fault -> its bit
+_BOARD_FAULT_BITS: Final = {
+    "overtemp": int(BoardFault.OVERTEMP),
+    "supply_fault": int(BoardFault.SUPPLY_FAULT),
+    "amp_fault": int(BoardFault.AMP_FAULT),
+}
 _ENC_WATCHDOG: Final = int(EncoderStatus.WATCHDOG_TRIPPED)
 _ENC_NOT_HOMED: Final = int(EncoderStatus.NOT_HOMED)
 _STR_WATCHDOG: Final = int(StrainStatus.WATCHDOG_TRIPPED)
@@ -376,6 +390,7 @@ class _Board:
         "applied_mv",
         "bad_counter",
         "bad_dlc",
+        "cause",
         "faults",
         "heartbeat",
         "last_cmd_counter",
@@ -403,6 +418,8 @@ class _Board:
         self.applied_mv = 0
         # boots with its output off and disarmed: gripd must send ENABLE=0 first
         self.faults = int(BoardFault.RESET_OCCURRED | BoardFault.ESTOP_ACTIVE)
+        #: the faults whose cause is present now (emulator.faults.board_fault)
+        self.cause = 0
         self.heartbeat = 0
         self.last_cmd_counter = 0
         #: when the watchdog was last fed (a valid command, or a re-arm): plant tick, s, ns
@@ -492,6 +509,7 @@ class Emulator:
         self.arm = _Board("arm", ARM_STATUS_ID, ARM_VOLTAGE_LIMIT_MV)
         self.finger = _Board("finger", FINGER_STATUS_ID, FINGER_VOLTAGE_LIMIT_MV)
         self._boards = (self.arm, self.finger)
+        self._set_ranges()
         self._rng = np.random.default_rng(self.knobs.seed)
         #: the counter of the newest SYNC the boards received: the only one a command may carry
         self._sync_counter = -1
@@ -641,6 +659,17 @@ class Emulator:
         knobs = EmulatorFaults.model_validate({**self.knobs.model_dump(), **changes})
         self._check_knobs(knobs)
         self.knobs = knobs
+        self._set_ranges()
+
+    def _set_ranges(self) -> None:
+        """Each board's command range: the protocol's, or the knob's narrower one."""
+        k = self.knobs
+        self.arm.limit_mv = ARM_VOLTAGE_LIMIT_MV
+        self.finger.limit_mv = FINGER_VOLTAGE_LIMIT_MV
+        if k.arm_range_v is not None:
+            self.arm.limit_mv = round(k.arm_range_v * 1000.0)
+        if k.finger_range_v is not None:
+            self.finger.limit_mv = round(k.finger_range_v * 1000.0)
 
     def applied_v(self) -> tuple[float, float]:
         """The voltages the amplifiers are driven to now (arm, finger)."""
@@ -754,16 +783,30 @@ class Emulator:
         new_tick = counter != self._sync_counter  # a repeated SYNC opens no new command
         self._sync_counter = counter
         estop = flags & _SYNC_ESTOP
+        k = self.knobs
+        struck: _Board | None = None
+        cause = 0
+        if k.board_fault is not None:  # the board's own fault, while its cause lasts
+            struck = self.arm if k.board_fault_board == "arm" else self.finger
+            t, since = self.rig.t_s, k.board_fault_at_s
+            if t >= since and (k.board_fault_s is None or t < since + k.board_fault_s):
+                cause = _BOARD_FAULT_BITS[k.board_fault]
         for b in self._boards:
             if new_tick:
                 b.taken = False
             before = b.faults
+            if b is struck:
+                b.cause = cause
+                b.faults = (b.faults & ~_LIVE) | cause
+                if cause:
+                    b.applied_mv = 0
             if estop:
                 b.faults |= _ESTOP_ACTIVE
                 b.applied_mv = 0
             if flags & _SYNC_CLEAR:
                 # the re-arm after ESTOP (and at boot): CLEAR_FAULTS in a SYNC without ESTOP
-                b.faults &= ~_CLEARABLE if estop else ~(_CLEARABLE | _ESTOP_ACTIVE)
+                clearable = _CLEARABLE & ~b.cause
+                b.faults &= ~clearable if estop else ~(clearable | _ESTOP_ACTIVE)
                 if b.armed and before & _DISARMED:
                     self._rearmed(b, now)
             if b.faults != before:

@@ -10,6 +10,7 @@ against the emulator: ESTOP in every SYNC while faulted, and the re-arm on reset
 
 from __future__ import annotations
 
+import can
 import pytest
 from cobs import cobs  # type: ignore[import-untyped, unused-ignore]
 
@@ -18,11 +19,13 @@ from gripd.drivers.boards import BoardDriver
 from gripd.drivers.framing import crc16
 from gripd.drivers.protocol import (
     ENCODER_ID,
+    FINGER_STATUS_ID,
     SYNC_ID,
     TICK_DONE_ID,
     BoardFault,
     EncoderStatus,
     SyncFlags,
+    decode_arm_status,
     decode_encoder,
     encode_sync,
 )
@@ -203,6 +206,89 @@ def test_gripd_sends_estop_in_every_sync_while_faulted_and_rearms_on_reset(pair:
         sup.commands.put(Request("move", {"position_rad": 0.0, "duration_s": 0.5}))
         rig.tick(10)
         assert emu.arm.applied_mv != 0 and emu.arm.watchdog_trips == 0
+
+
+# --------------------------------------------------------------------------- board faults
+
+
+def finger_status(frames: list[can.Message]) -> tuple[int, int, int, int, int, int] | None:
+    """The last FINGER_STATUS among ``frames``, decoded (the layout of ARM_STATUS)."""
+    st = by_id(frames, FINGER_STATUS_ID)
+    return decode_arm_status(st[-1].data) if st else None
+
+
+@pytest.mark.parametrize("link", LINKS)
+def test_a_command_beyond_a_narrowed_range_latches_until_clear_faults(link: str) -> None:
+    """emulator.faults.finger_range_v: the finger board takes 0.1 V at most.  A 0.15 V
+    command is rejected (0 V, CMD_OUT_OF_RANGE in a status at once); commands inside the
+    range drive again, the bit stays until CLEAR_FAULTS, which with ESTOP clears it and
+    leaves the board stopped; the re-arm (without ESTOP) lets it drive."""
+    with served_emulator("emulator.faults.finger_range_v=0.1", link=link) as (emu, host, _c):
+        k = drive(host, 0, 2, 0, 100)
+        assert emu.applied_v() == (0.0, 0.1)
+        host.sync(k)
+        host.command(0, 150, True)
+        st = finger_status(host.frames())
+        assert st is not None and st[0] == 0 and st[1] & BoardFault.CMD_OUT_OF_RANGE
+        assert emu.finger.out_of_range == 1 and emu.applied_v() == (0.0, 0.0)
+        host.tick(k + 1, 0, -100)
+        assert emu.applied_v() == (0.0, -0.1) and emu.finger.faults & BoardFault.CMD_OUT_OF_RANGE
+        st = finger_status(host.sync(k + 2, _CLEAR | _ESTOP))  # FAULTS changed: at once
+        assert st is not None and st[1] == BoardFault.ESTOP_ACTIVE
+        host.command(0, 100, True)
+        assert emu.applied_v() == (0.0, 0.0)
+        host.sync(k + 3, _CLEAR)
+        host.command(0, 100, True)
+        assert emu.applied_v() == (0.0, 0.1) and emu.finger.faults == 0
+
+
+@pytest.mark.parametrize("link", LINKS)
+def test_overtemp_latches_until_a_clear_faults_once_cool(link: str) -> None:
+    """emulator.faults.board_fault=overtemp, from plant tick 5 to tick 10 (0.009 s for
+    0.01 s, lock-step): output 0 V; a CLEAR_FAULTS while hot changes nothing; cool, the
+    bit stays (no status: no change) until the next CLEAR_FAULTS clears it."""
+    knobs = (
+        "emulator.faults.board_fault=overtemp",
+        "emulator.faults.board_fault_at_s=0.009",
+        "emulator.faults.board_fault_s=0.01",
+    )
+    with served_emulator(*knobs, link=link) as (emu, host, _clock):
+        drive(host, 0, 4)
+        assert emu.applied_v() == (1.0, 0.1)
+        st = arm_status(host.tick(5, 1000, 100))  # hot: a status at once, before the answer
+        assert st is not None and st[0] == 0 and st[1] == BoardFault.OVERTEMP
+        assert emu.applied_v() == (0.0, 0.1)  # the arm board's; the finger's drives on
+        assert arm_status(host.sync(6, _CLEAR)) is None and emu.arm.faults == BoardFault.OVERTEMP
+        host.command(1000, 100, True)
+        assert emu.applied_v() == (0.0, 0.1)
+        for k in range(7, 12):
+            assert arm_status(host.tick(k, 1000, 100)) is None  # cool from 10 on: latched
+        assert not emu.arm.cause and emu.arm.faults == BoardFault.OVERTEMP
+        st = arm_status(host.sync(12, _CLEAR))
+        assert st is not None and st[1] == 0
+        host.command(1000, 100, True)
+        assert emu.applied_v() == (1.0, 0.1)
+
+
+@pytest.mark.parametrize("link", LINKS)
+def test_amp_fault_shows_while_its_cause_lasts_whatever_clear_faults_says(link: str) -> None:
+    knobs = (
+        "emulator.faults.board_fault=amp_fault",
+        "emulator.faults.board_fault_board=finger",
+        "emulator.faults.board_fault_at_s=0.009",
+        "emulator.faults.board_fault_s=0.01",
+    )
+    with served_emulator(*knobs, link=link) as (emu, host, _clock):
+        drive(host, 0, 4)
+        st = finger_status(host.tick(5, 1000, 100))
+        assert st is not None and st[0] == 0 and st[1] == BoardFault.AMP_FAULT
+        for k in range(6, 10):
+            assert finger_status(host.sync(k, _CLEAR)) is None  # not cleared: no change
+            host.command(1000, 100, True)
+            assert emu.applied_v() == (1.0, 0.0)
+        st = finger_status(host.tick(10, 1000, 100))  # the cause gone: the fault with it
+        assert st is not None and st[1] == 0
+        assert emu.applied_v() == (1.0, 0.1)
 
 
 # --------------------------------------------------------------------------- NOT_HOMED
