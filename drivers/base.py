@@ -165,6 +165,20 @@ class Driver(ABC):
         comes back (docs/lifecycle.md).  A driver without a link has nothing to reopen."""
         return f"the {self.kind} driver has no link to reopen"
 
+    def clear_faults(self) -> str | None:
+        """Ask the boards to clear their latched faults whose cause is gone (``board_fault``:
+        CLEAR_FAULTS in the next SYNC, with ESTOP while the commands say estop); None once
+        asked, else why not.  ``reset`` calls it in FAULT only.  Until a board that showed
+        a fault has sent a status after that SYNC went out, the readings still say
+        BOARD_FAULT (a status from before the clear is no answer to it).  A driver without
+        boards has nothing to clear."""
+        return f"the {self.kind} driver has no boards to clear"
+
+    def board_faults(self) -> str:
+        """What the boards report that faults the rig (``board_fault``), e.g. ``arm:
+        amp_fault``, for a refused reset's message; empty when nothing."""
+        return ""
+
     def counters(self) -> tuple[int, int, int]:
         """Running totals for the health warnings (gripd.health), read once a second:
         (link errors, board status frames that confirmed our latest commands, frames

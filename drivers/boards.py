@@ -16,6 +16,9 @@ moving bytes lives here, in :class:`BoardDriver`:
 * the stop: while the commands say ``estop`` (the supervisor is faulted or
   e-stopped) every SYNC carries ESTOP, and the first SYNC after it CLEAR_FAULTS,
   the boards' re-arm;
+* a board's latched fault: ``clear_faults()`` (a reset) puts CLEAR_FAULTS in the next
+  SYNC (ESTOP with it while faulted), and BOARD_FAULT holds until each board that
+  showed a fault has sent a status received after that SYNC went out;
 * the stepped clock (test rigs): ``wait_tick(tick)`` takes frames until the
   rig's TICK_DONE mark for the tick's counter has come (docs/protocol.md,
   "Lock-step"); on the wall clock a mark is counted and ignored;
@@ -112,6 +115,9 @@ _ESTOP: Final = int(SyncFlags.ESTOP)
 #: a status frame confirms our commands when its LAST_CMD_COUNTER is at most this many
 #: ticks behind ours (it is sent while the next tick's SYNC may already be out)
 _CMD_LAG_OK: Final = 3
+#: the boards as bits of a mask (which ones a clear waits for)
+_ARM: Final = 1
+_FINGER: Final = 2
 
 
 def status_names(bits: int) -> list[str]:
@@ -185,6 +191,8 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         #: recover() calls, and those that could not reopen the link (kept across them)
         self.recoveries = 0
         self.recover_failures = 0
+        #: clear_faults() calls (kept across reopens)
+        self.board_clears = 0
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -198,6 +206,10 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         self._enc_status = 0
         self._str_status = 0
         self._board_bits = 0
+        #: boards asked to clear their faults: the clear not yet sent, sent and not yet
+        #: answered by a status (masks of _ARM, _FINGER); BOARD_FAULT holds meanwhile
+        self._clear_asked = 0
+        self._clear_waiting = 0
         self._sync_flags = _CLEAR_FAULTS  # the first SYNC acknowledges the boards' reset
         self._estop = False  # the last command's estop: ESTOP in every SYNC
         self._link_bits = 0
@@ -251,21 +263,53 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         went out on the old link and its mark may have come, so the tick's counter stays
         (its command goes out with it, the boards take it) and no SYNC is sent again; the
         readings that came before the reopen are dropped (the first fresh ones are the
-        reopened link's)."""
+        reopened link's).  A board that showed a fault before it is waited for as after
+        ``clear_faults`` (that first SYNC's CLEAR_FAULTS is the clear)."""
         self.recoveries += 1
         try:
             self._close()
         except (OSError, GripdError):
             pass  # what was left of the old link
         tick = (self._counter, self._prev_counter, self._synced, self._marked)
+        faulted = self._faulted_boards() | self._clear_asked | self._clear_waiting
         self._reset_state()
         self._counter, self._prev_counter, self._synced, self._marked = tick
+        self._clear_asked = faulted
+        self._board_bits = self._board_status_bits()
         try:
             self._open()
         except GripdError as exc:
             self.recover_failures += 1
             return str(exc)
         return None
+
+    def clear_faults(self) -> str | None:
+        """CLEAR_FAULTS in the next SYNC (with ESTOP while the commands say estop); the
+        boards that show a fault now are waited for: BOARD_FAULT holds until a status of
+        each is received after that SYNC went out.  Always asked (None)."""
+        self.board_clears += 1
+        self._clear_asked |= self._faulted_boards() | self._clear_waiting
+        self._clear_waiting = 0
+        self._sync_flags |= _CLEAR_FAULTS
+        self._board_bits = self._board_status_bits()
+        return None
+
+    def board_faults(self) -> str:
+        waiting = self._clear_asked | self._clear_waiting
+        out = []
+        for bit, name, b in ((_ARM, "arm", self.arm_board), (_FINGER, "finger", self.finger_board)):
+            what = [
+                m.name.lower()
+                for m in BoardFault
+                if m.name and b.faults & m.value & _BOARD_FAULT_FLAGS
+            ]
+            if b.protocol_version != PROTOCOL_VERSION:
+                what.append(f"protocol version {b.protocol_version}")
+            if waiting & bit:
+                what.append("no status since the clear")
+            if what:
+                out.append(f"{name}: {', '.join(what)}")
+        return "; ".join(out)
 
     def sync(self, tick: int) -> None:
         """Start tick ``tick``: SYNC with counter ``tick & 0xFF``."""
@@ -288,8 +332,14 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         flags = self._sync_flags
         if self._estop:
             flags |= _ESTOP
-        self._tx(SYNC_ID, encode_sync(counter, flags))
+        sent = self._tx(SYNC_ID, encode_sync(counter, flags))
         self._sync_flags = 0
+        if self._clear_asked:
+            if sent:  # from now on a status answers the clear
+                self._clear_waiting |= self._clear_asked
+                self._clear_asked = 0
+            else:
+                self._sync_flags = _CLEAR_FAULTS  # not out: the next SYNC carries it
 
     def wait_tick(self, tick: int, timeout_s: float) -> bool:
         """Take frames until the rig's TICK_DONE for ``tick`` has come (at most ``timeout_s``)."""
@@ -403,8 +453,13 @@ class BoardDriver(Driver, Generic[LinkConfig]):
                 self._bad_length(n, _STATUS_DLC)
                 return
             self.rx_status += 1
-            board = self.arm_board if arbitration_id == ARM_STATUS_ID else self.finger_board
+            if arbitration_id == ARM_STATUS_ID:
+                board, bit = self.arm_board, _ARM
+            else:
+                board, bit = self.finger_board, _FINGER
             board.update(data)
+            if self._clear_waiting & bit:
+                self._clear_waiting &= ~bit  # its answer to the clear
             self._board_bits = self._board_status_bits()
             if self.commands:
                 # the board's last valid command: this tick's or one of the last few
@@ -435,29 +490,38 @@ class BoardDriver(Driver, Generic[LinkConfig]):
             self.late += 1
 
     def _board_status_bits(self) -> int:
-        a, f = self.arm_board, self.finger_board
-        faults = a.faults | f.faults
         bits = 0
-        if faults & _BOARD_WATCHDOG_FLAG:
+        if (self.arm_board.faults | self.finger_board.faults) & _BOARD_WATCHDOG_FLAG:
             bits |= _S_WATCHDOG
-        if faults & _BOARD_FAULT_FLAGS or a.protocol_version != PROTOCOL_VERSION:
+        if self._faulted_boards() or self._clear_asked or self._clear_waiting:
             bits |= _S_BOARD_FAULT
-        elif f.protocol_version != PROTOCOL_VERSION:
-            bits |= _S_BOARD_FAULT  # frames of another protocol version cannot be trusted
         return bits
+
+    def _faulted_boards(self) -> int:
+        """The boards whose last status shows a fault (or another protocol version: their
+        frames cannot be trusted), as a mask."""
+        mask = 0
+        a, f = self.arm_board, self.finger_board
+        if a.faults & _BOARD_FAULT_FLAGS or a.protocol_version != PROTOCOL_VERSION:
+            mask |= _ARM
+        if f.faults & _BOARD_FAULT_FLAGS or f.protocol_version != PROTOCOL_VERSION:
+            mask |= _FINGER
+        return mask
 
     # ------------------------------------------------------------------ frames out
 
-    def _tx(self, arbitration_id: int, data: bytes) -> None:
+    def _tx(self, arbitration_id: int, data: bytes) -> bool:
+        """Send one frame unless backing off; whether it went out."""
         if self._skip_tick:
             self.tx_skipped += 1
-            return
+            return False
         result = self._send(arbitration_id, data)
         if result == TX_OK:
             self.tx_frames += 1
             self._tx_backoff = 0
             self._tx_down = False
-        elif result == TX_BUSY:
+            return True
+        if result == TX_BUSY:
             self.tx_busy += 1
             b = self._tx_backoff
             b = 1 if b == 0 else min(2 * b, self._backoff_max)
@@ -466,6 +530,7 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         else:
             self.tx_errors += 1
             self._tx_down = True
+        return False
 
     # ------------------------------------------------------------------ state
 
@@ -484,6 +549,12 @@ class BoardDriver(Driver, Generic[LinkConfig]):
             counter=self._counter,
             recoveries=self.recoveries,
             recover_failures=self.recover_failures,
+            board_clears=self.board_clears,
+            clear_waiting=[
+                name
+                for bit, name in ((_ARM, "arm"), (_FINGER, "finger"))
+                if (self._clear_asked | self._clear_waiting) & bit
+            ],
             syncs=self.syncs,
             commands=self.commands,
             estop=self._estop,

@@ -162,8 +162,10 @@ VERB_TABLE: tuple[Verb, ...] = (
     ),
     Verb(
         "reset",
-        "fault -> inactive once the cause is gone (a link fault: the link reopened first)",
+        "fault -> inactive once the cause is gone (a link fault: the link reopened first; "
+        "a board fault: the boards sent CLEAR_FAULTS first)",
         errors=("cause_present", "busy", "faulted"),
+        reply=("link", "boards"),
     ),
     Verb(
         "tare",
@@ -225,7 +227,7 @@ ERRORS: Mapping[str, str] = {
     "unknown_verb": "cmd/<x> where <x> is no verb",
     "bad_key": "a mutating verb queried (or a setpoint put) through a wildcard",
     "busy": "the command ring is full; a grasp sequence is running; a tare is running; "
-    "a reset is checking a reopened link",
+    "a reset is checking the readings after a reopened link or a board clear",
     "timeout": "the control thread did not answer within api.command_timeout_s",
     "shutting_down": "the daemon stopped while the command was queued",
     "internal": "a bug of ours (the message says which); the daemon keeps serving",

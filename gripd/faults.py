@@ -77,10 +77,16 @@ class Code:
     @property
     def cause_in_measurement(self) -> bool:
         """``reset`` refuses while the tick's measurement still shows the cause."""
-        return self.clears == "reset once the cause is gone"
+        return self.clears in (_GONE, _BOARD_CLEAR)
 
 
 _GONE: Clears = "reset once the cause is gone"
+#: board_fault: what gripd.handlers.reset does with it (Driver.clear_faults)
+_BOARD_CLEAR: Clears = (
+    "reset: it sends the boards CLEAR_FAULTS and clears once a status of each faulted board, "
+    "received after it, shows no fault (CMD_OUT_OF_RANGE; OVERTEMP once cool); SUPPLY_FAULT "
+    "and AMP_FAULT only once their cause is gone (the board's power cycled)"
+)
 _RESTART: Clears = "restart (gripd exits 1)"
 _ITSELF: Clears = "itself"
 
@@ -241,8 +247,10 @@ CODE_TABLE: tuple[Code, ...] = (
         "fault",
         "an I/O board reports a fault (over-temperature, supply, amplifier, a command "
         "out of range) or speaks another protocol version",
-        "read the boards' faults in the stats (driver.boards); fix the board; gripctl reset",
-        _GONE,
+        "read the boards' faults (a refused reset names them; stats: driver.boards); "
+        "gripctl reset clears a rejected command's latch; fix what the board reports "
+        "(temperature, supply, amplifier) or use a board of this protocol version",
+        _BOARD_CLEAR,
     ),
     Code(
         "driver_io",

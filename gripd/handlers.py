@@ -155,7 +155,9 @@ def estop(sup: Supervisor, req: Request, a: Args) -> Reply:
 
 #: the link fault a reset answers by reopening the driver's link (Driver.recover)
 LINK_FAULT = "bus_error"
-#: after a reopen, how long the readings have to show every cause gone (s)
+#: the board fault a reset answers by asking the boards to clear (Driver.clear_faults)
+BOARD_FAULT = "board_fault"
+#: after a reopen or a clear, how long the readings have to show every cause gone (s)
 RECOVER_VERIFY_S = 0.5
 
 
@@ -163,8 +165,14 @@ def _present(sup: Supervisor, m: Measurement) -> list[str]:
     return [c for c in sup.faults.active if sup.safety.cause_present(c, m)]
 
 
-def _refuse(present: list[str], why: str = "") -> CommandError:
-    return CommandError("cause_present", "fault cause still present: " + ", ".join(present) + why)
+def _causes(sup: Supervisor, present: list[str]) -> str:
+    """The causes that still show, board_fault with what the boards report."""
+    boards = sup.driver.board_faults() if BOARD_FAULT in present else ""
+    return ", ".join(f"{c} ({boards})" if c == BOARD_FAULT and boards else c for c in present)
+
+
+def _refuse(sup: Supervisor, present: list[str], why: str = "") -> CommandError:
+    return CommandError("cause_present", f"fault cause still present: {_causes(sup, present)}{why}")
 
 
 def _clear(sup: Supervisor, **data: Any) -> Reply:
@@ -177,48 +185,70 @@ def _clear(sup: Supervisor, **data: Any) -> Reply:
 
 def reset(sup: Supervisor, req: Request, a: Args) -> Reply | None:
     """FAULT -> INACTIVE once every cause is gone.  A link fault (bus_error) is answered
-    by reopening the link (Driver.recover), and the reply waits for the readings of the
-    reopened link (:class:`Recovery`)."""
+    by reopening the link (Driver.recover), a board fault (board_fault) by asking the
+    boards to clear theirs (Driver.clear_faults); the reply then waits for readings
+    taken after it (:class:`Recovery`)."""
     if sup.mode is not Mode.FAULT:
         return unchanged(sup, "no fault to reset")
     if sup.recovery.request is not None:
-        raise CommandError("busy", "a reset is checking the reopened link's readings")
+        said = _RECOVERIES[sup.recovery.done][1]
+        raise CommandError("busy", f"a reset is waiting for the readings ({said})")
     present = _present(sup, sup.last_meas)
     if LINK_FAULT in present:
-        why = sup.driver.recover()
+        why = sup.driver.recover()  # and the boards' faults: its first SYNC clears them
         if why is not None:
             sup.emit("info", "link_not_reopened", why)
-            raise _refuse(present, f" (the link was not reopened: {why})")
+            raise _refuse(sup, present, f" (the link was not reopened: {why})")
         sup.emit("info", "link_reopened", f"{sup.driver.kind}: reopened by reset")
-        sup.recovery.start(req, max(1, round(RECOVER_VERIFY_S / sup.period_s)))
+        sup.recovery.start(req, max(1, round(RECOVER_VERIFY_S / sup.period_s)), "link")
+        return None
+    if BOARD_FAULT in present:
+        boards = sup.driver.board_faults()
+        why = sup.driver.clear_faults()
+        if why is not None:
+            raise _refuse(sup, present, f" ({why})")
+        sup.emit("info", "clear_faults_sent", f"CLEAR_FAULTS sent by reset ({boards})")
+        sup.recovery.start(req, max(1, round(RECOVER_VERIFY_S / sup.period_s)), "boards")
         return None
     if present:
-        raise _refuse(present)
+        raise _refuse(sup, present)
     return _clear(sup)
 
 
-class Recovery:
-    """A reset after the link was reopened: answered on the first tick whose readings
-    are fresh and show no fault's cause (the rig goes to INACTIVE), or with
-    ``cause_present`` after ``ticks`` ticks without one."""
+#: what a reset did before its reply waits for the readings (Recovery): the reply's
+#: field and its value, and how the messages say it
+_RECOVERIES = {
+    "link": ("reopened", "the link was reopened"),
+    "boards": ("cleared", "the boards were sent CLEAR_FAULTS"),
+}
 
-    __slots__ = ("left", "request")
+
+class Recovery:
+    """A reset after the link was reopened or the boards were asked to clear their faults:
+    answered on the first tick whose readings are fresh and show no fault's cause (the
+    rig goes to INACTIVE), or with ``cause_present`` after ``ticks`` ticks without one."""
+
+    __slots__ = ("done", "left", "request")
 
     def __init__(self) -> None:
         #: ticks still to wait (0: none pending); tested on every tick
         self.left = 0
         self.request: Request | None = None
+        #: what the reset did: a key of _RECOVERIES
+        self.done = "link"
 
-    def start(self, req: Request, ticks: int) -> None:
+    def start(self, req: Request, ticks: int, done: str) -> None:
         self.left = ticks
         self.request = req
+        self.done = done
 
     def abort(self, code: str) -> None:
         """A new fault while waiting: the reset does not clear it; answered now."""
         req, self.request = self.request, None
         self.left = 0
         if req is not None:
-            req.reply(error("faulted", f"reset aborted: {code} raised after the link reopened"))
+            said = _RECOVERIES[self.done][1]
+            req.reply(error("faulted", f"reset aborted: {code} raised after {said}"))
 
     def step(self, sup: Supervisor, m: Measurement) -> None:
         """One tick of the wait (the tick calls it while ``left``)."""
@@ -230,11 +260,12 @@ class Recovery:
         present = _present(sup, m)
         if m.arm_fresh and m.finger_fresh and not present:
             self.left, self.request = 0, None
-            req.reply(_clear(sup, link="reopened"))
+            req.reply(_clear(sup, **{self.done: _RECOVERIES[self.done][0]}))
         elif not self.left:
             self.request = None
-            causes = ", ".join(present) or "no fresh readings"
-            why = f"the link was reopened, but {RECOVER_VERIFY_S:g} s later: {causes}"
+            said = _RECOVERIES[self.done][1]
+            causes = _causes(sup, present) or "no fresh readings"
+            why = f"{said}, but {RECOVER_VERIFY_S:g} s later: {causes}"
             req.reply(error("cause_present", why))
 
 

@@ -10,11 +10,13 @@
 * ACTIVE: controllers running; the arm starts holding where it is (bumpless).
 * FAULT: latched, outputs zero on the tick the fault is seen; the reason is
   kept in the fault registry; only ``reset`` leaves it, and only when the
-  cause is gone.  A link fault (``bus_error``: a latched bus-off, a serial
-  port that vanished) is the one cause ``reset`` acts on: it reopens the link
-  (``Driver.recover``) and answers once the reopened link's readings are fresh
-  and show no cause, within 0.5 s (gripd.handlers.Recovery).  What each code
-  needs (reset, reset once the cause is gone, restart): docs/faults.md.
+  cause is gone.  Two causes ``reset`` acts on: a link fault (``bus_error``: a
+  latched bus-off, a serial port that vanished), for which it reopens the link
+  (``Driver.recover``), and a board's latched fault (``board_fault``), for which
+  it sends the boards CLEAR_FAULTS (``Driver.clear_faults``); then it answers
+  once readings taken after that are fresh and show no cause, within 0.5 s
+  (gripd.handlers.Recovery).  What each code needs (reset, reset once the
+  cause is gone, restart): docs/faults.md.
 
 The value is the ``mode`` column of the tick rows (gripd.ring).
 """

@@ -132,7 +132,7 @@ class Supervisor:
         self.setpoint_last_s = -1.0
         self.release_until_s = -1.0
         self.tare = Tare()
-        #: a reset waiting for a reopened link's readings
+        #: a reset waiting for the readings after a reopened link or a board clear
         self.recovery = Recovery()
         #: set from a signal handler (SIGUSR1): applied at the start of the next tick
         self.estop_requested = False
@@ -199,7 +199,7 @@ class Supervisor:
         # a running grasp ends first: its final step event comes before the fault's
         self.end_sequence(Step.FAULT, f"{code}: {message}")
         if self.recovery.request is not None and code not in self.faults.active:
-            self.recovery.abort(code)  # a new fault: not the reopened link's to clear
+            self.recovery.abort(code)  # a new fault: not the reset's to clear
         self.faults.raise_fault(code, message, self.t_s)
         self.core.all_off()
         self.release_until_s = -1.0

@@ -1,0 +1,312 @@
+"""A board's latched fault cleared by `reset`, no restart (docs/api.md, "`reset` after a
+board fault").
+
+A board that rejected a command outside its range latches CMD_OUT_OF_RANGE, which only
+CLEAR_FAULTS clears; gripd faults (`board_fault`) and sends ESTOP in every SYNC.  `reset`
+sends the boards CLEAR_FAULTS (with ESTOP: they stay off until the re-arm) and answers
+once a status of each faulted board received after that SYNC shows no fault; a fault the
+board does not clear (AMP_FAULT) is refused with `cause_present` naming it.
+
+Over the wire first: `gripd run` (serial driver, stepped clock, the API) and `gripd
+emulate --pty` (lock-step), two processes, the client over Zenoh.  Then gripd's driver
+and supervisor against the emulator in a thread (CAN and serial), tick by tick.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from gripd.api.client import Client
+from gripd.drivers.base import SensorStatus
+from gripd.drivers.boards import BoardDriver
+from gripd.drivers.protocol import (
+    FINGER_STATUS_ID,
+    PROTOCOL_VERSION,
+    BoardFault,
+    encode_arm_status,
+)
+from gripd.recording import read_recording
+from gripd.supervisor import Mode
+from tests.api_helpers import Daemon, gripd_api, wait_until, write_secrets
+from tests.test_emulate_cli import emulate
+from tests.wire_helpers import (
+    SIM_YAML,
+    TEST_OVERRIDES,
+    EmulatorPeer,
+    SteppedRig,
+    can_pair,
+    serial_pair,
+)
+
+RIG = "boards"
+#: the finger board of these rigs takes at most 0.1 V: a release at 0.2 V is rejected
+NARROW = "0.1"
+_OUT_OF_RANGE = int(BoardFault.CMD_OUT_OF_RANGE)
+_ESTOP_ACTIVE = int(BoardFault.ESTOP_ACTIVE)
+_BOARD_FAULT = int(SensorStatus.BOARD_FAULT)
+#: reset's wait for the readings after the clear: 0.5 s of 2 ms ticks
+VERIFY_TICKS = 250
+
+
+# --------------------------------------------------------------------------- two processes
+
+
+@contextmanager
+def rig_over_a_pty(
+    tmp_path: Path, *emu_args: str
+) -> Iterator[tuple[Daemon, Client, dict[str, Any]]]:
+    """`gripd emulate --pty` with ``emu_args`` and a `gripd run` with the API on its port;
+    an operator's client; the emulator's stats, filled once both have stopped."""
+    emu_stats = tmp_path / "emu.json"
+    stats: dict[str, Any] = {}
+    with emulate("--config", str(SIM_YAML), "--stats-json", str(emu_stats), *emu_args) as (
+        proc,
+        path,
+    ):
+        # the reset of a fault that stays waits 0.5 s of plant time: a loaded host may
+        # take longer than the default 2 s for those ticks (a harness bound)
+        sets = (
+            "driver.kind=serial",
+            f"driver.port={path}",
+            "loop.clock=stepped",
+            "api.command_timeout_s=60",
+        )
+        with gripd_api(tmp_path, RIG, write_secrets(tmp_path / "secrets"), *sets) as d:
+            c = d.client()
+            try:
+                yield d, c, stats
+            finally:
+                c.close()
+            rc, err, gripd_stats = d.stop()
+            assert rc == 0, err
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    stats.update(gripd=gripd_stats, emulator=json.loads(emu_stats.read_text()))
+
+
+def mode_is(c: Client, mode: str) -> dict[str, Any] | None:
+    st = c.call(RIG, "status")
+    return dict(st) if st["mode"] == mode else None
+
+
+def test_a_rejected_command_is_cleared_by_reset_without_a_restart(tmp_path: Path) -> None:
+    """The finger board rejects a 0.2 V release (its range 0.1 V): board_fault.  reset
+    sends CLEAR_FAULTS, the rig is inactive on the next tick, and activate drives the
+    boards again (a release inside the range is applied)."""
+    with rig_over_a_pty(tmp_path, "--finger-range", NARROW) as (d, c, stats):
+        wait_until(lambda: mode_is(c, "inactive"), "sensors verified")
+        assert c.call(RIG, "activate")["mode"] == "active"
+        assert c.call(RIG, "release", {"voltage_v": -0.2, "duration_s": 0.5})["ok"]
+        st = wait_until(lambda: mode_is(c, "fault"), "the board's fault")
+        assert st["faults"] == ["board_fault"], st
+        reply = c.call(RIG, "reset")
+        assert reply["ok"] and reply["mode"] == "inactive", reply
+        assert reply["boards"] == "cleared", reply
+        assert c.call(RIG, "status")["faults"] == []
+        assert c.call(RIG, "activate")["mode"] == "active"
+        rel = c.call(RIG, "release", {"voltage_v": -0.05, "duration_s": 0.05})
+        assert rel["ok"], rel
+        wait_until(lambda: c.call(RIG, "status")["t_s"] > rel["until_s"], "the release ended")
+        assert c.call(RIG, "status")["mode"] == "active"
+        assert c.call(RIG, "deactivate")["mode"] == "inactive"
+    g, e = stats["gripd"], stats["emulator"]
+    finger = e["boards"]["finger"]
+    assert finger["commands_out_of_range"] == 1, finger
+    assert finger["max_abs_applied_mv"] == 50, finger  # the second release: applied
+    assert "cmd_out_of_range" not in finger["faults"], finger
+    assert [f["code"] for f in g["faults"]["faults"]] == ["board_fault"], g["faults"]
+    assert g["driver"]["board_clears"] == 1 and g["driver"]["recoveries"] == 0, g["driver"]
+    # on the stepped clock: the clear goes out in the SYNC after the reset's tick, and the
+    # board's status at once answers it before that tick's readings: inactive on it
+    events = read_recording(d.out / "recording.mcap").events
+    (asked,) = [ev for ev in events if ev["name"] == "clear_faults_sent"]
+    period_s = 0.002
+    assert "finger: cmd_out_of_range" in asked["detail"], asked
+    assert round(asked["t_s"] / period_s) + 1 == reply["applied_tick"], (asked, reply)
+
+
+def test_a_fault_the_boards_do_not_clear_is_still_refused(tmp_path: Path) -> None:
+    """The arm board's amplifier faults for good (AMP_FAULT, 0.1 s of plant time in):
+    reset sends CLEAR_FAULTS, the boards answer with the fault still there, and 0.5 s
+    later the reset is refused with cause_present naming it; the rig stays in fault."""
+    with rig_over_a_pty(tmp_path, "--board-fault", "amp_fault", "--board-fault-at", "0.1") as (
+        _d,
+        c,
+        stats,
+    ):
+        st = wait_until(lambda: mode_is(c, "fault"), "the amplifier's fault")
+        assert st["faults"] == ["board_fault"], st
+        reply = c.call(RIG, "reset")
+        assert reply["error"]["code"] == "cause_present", reply
+        message = reply["error"]["message"]
+        assert message.startswith("the boards were sent CLEAR_FAULTS, but 0.5 s later: "), message
+        assert "board_fault (arm: amp_fault" in message, message
+        st = c.call(RIG, "status")
+        assert st["mode"] == "fault" and st["faults"] == ["board_fault"], st
+    arm = stats["emulator"]["boards"]["arm"]
+    assert "amp_fault" in arm["faults"], arm
+
+
+# --------------------------------------------------------------------------- in-process
+
+PAIRS = [can_pair, serial_pair]
+
+
+@contextmanager
+def stepped(pair: Any, *overrides: str) -> Iterator[SteppedRig]:
+    with pair(*TEST_OVERRIDES, *overrides) as (driver, peer):
+        assert isinstance(driver, BoardDriver) and isinstance(peer, EmulatorPeer)
+        rig = SteppedRig(driver, peer)
+        rig.until(lambda: rig.sup.mode is Mode.INACTIVE)
+        yield rig
+
+
+def faulted_by_a_rejected_release(rig: SteppedRig) -> int:
+    """Active, a release beyond the finger board's range: the tick it faults on."""
+    rig.send("activate")
+    rig.send("release", voltage_v=-0.2, duration_s=0.5)
+    release = rig.k
+    rig.until(lambda: rig.sup.mode is Mode.FAULT)
+    # the command of the release's tick is rejected; its status precedes the next answer
+    assert rig.k - 1 == release + 1 and rig.sup.faults.active == ["board_fault"]
+    assert [r["ok"] for r in rig.replies] == [True, True]
+    rig.replies.clear()
+    return rig.k - 1
+
+
+@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+def test_reset_clears_the_latch_with_estop_and_rearms_the_tick_after(pair: Any) -> None:
+    with stepped(pair, f"emulator.faults.finger_range_v={NARROW}") as rig:
+        emu, sup = rig.emu, rig.sup
+        faulted_by_a_rejected_release(rig)
+        rig.tick(5)
+        assert emu.finger.faults & _OUT_OF_RANGE and emu.finger.faults & _ESTOP_ACTIVE
+        rig.send("reset")
+        reset = rig.k
+        rig.tick()  # the reset's tick: the clear is asked, not sent yet
+        assert not rig.replies and sup.mode is Mode.FAULT
+        assert emu.finger.faults & _OUT_OF_RANGE
+        rig.tick()  # its SYNC: CLEAR_FAULTS with ESTOP; the status at once shows no fault
+        (reply,) = rig.replies
+        assert reply["ok"] and reply["boards"] == "cleared" and reply["mode"] == "inactive"
+        assert reply["applied_tick"] == reset + 1
+        assert not emu.finger.faults & _OUT_OF_RANGE
+        assert emu.finger.faults & _ESTOP_ACTIVE  # still stopped: ESTOP came with the clear
+        rig.tick()  # the first SYNC after the reset: CLEAR_FAULTS without ESTOP, the re-arm
+        assert not emu.finger.faults & _ESTOP_ACTIVE
+        rig.send("activate")
+        rig.send("release", voltage_v=-0.05, duration_s=0.05)
+        rig.tick(3)
+        assert sup.mode is Mode.ACTIVE and emu.finger.applied_mv == -50
+        assert emu.finger.out_of_range == 1 and emu.finger.watchdog_trips == 0
+        h = rig.driver.health()
+        assert h["board_clears"] == 1 and h["clear_waiting"] == []
+
+
+@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+def test_a_status_received_before_the_clear_went_out_is_no_answer(pair: Any) -> None:
+    """After the reset asked for the clear and before its SYNC, a status showing no
+    fault arrives (one the board sent earlier): BOARD_FAULT holds.  The boards' AMP_FAULT
+    does not clear, so no status answers the clear (no change of FAULTS, the status
+    period is 10 s here) and the reset is refused 0.5 s later."""
+    with stepped(
+        pair,
+        "emulator.faults.board_fault=amp_fault",
+        "emulator.faults.board_fault_board=finger",
+        "emulator.faults.board_fault_at_s=0.1",
+    ) as rig:
+        sup, driver = rig.sup, rig.driver
+        rig.until(lambda: sup.mode is Mode.FAULT)
+        assert sup.faults.active == ["board_fault"] and rig.emu.finger.faults & BoardFault.AMP_FAULT
+        rig.send("reset")
+        rig.tick()  # the clear asked
+        old = encode_arm_status(0, 0, 0, 0, PROTOCOL_VERSION, 0x0100)
+        rig.peer.inject(driver, FINGER_STATUS_ID, old)
+        assert driver.finger_board.faults == 0  # taken: it says nothing is wrong ...
+        ticks = rig.until(lambda: bool(rig.replies), VERIFY_TICKS + 5)
+        (reply,) = rig.replies  # ... and yet it answered nothing
+        assert reply["error"]["code"] == "cause_present", reply
+        assert reply["error"]["message"] == (
+            "the boards were sent CLEAR_FAULTS, but 0.5 s later: "
+            "board_fault (finger: no status since the clear)"
+        )
+        assert ticks == VERIFY_TICKS - 1 and sup.mode is Mode.FAULT
+        assert sup.last_meas.status & _BOARD_FAULT
+        assert driver.health()["clear_waiting"] == ["finger"]
+
+
+@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+def test_overtemp_is_cleared_by_a_reset_once_cool(pair: Any) -> None:
+    """OVERTEMP from 0.1 s for 0.05 s (plant time), latched: a reset while hot is refused
+    0.5 s later (the clear changes nothing, so no status answers it); by then it is cool,
+    and the next reset's clear clears it: inactive on the tick after."""
+    with stepped(
+        pair,
+        "emulator.faults.board_fault=overtemp",
+        "emulator.faults.board_fault_at_s=0.1",
+        "emulator.faults.board_fault_s=0.05",
+    ) as rig:
+        sup, emu = rig.sup, rig.emu
+        rig.until(lambda: sup.mode is Mode.FAULT)
+        assert emu.arm.cause and emu.arm.faults & BoardFault.OVERTEMP
+        rig.send("reset")
+        rig.until(lambda: bool(rig.replies), VERIFY_TICKS + 5)
+        assert rig.replies[-1]["error"]["code"] == "cause_present", rig.replies
+        assert (
+            "board_fault (arm: overtemp, no status since the clear)"
+            in (rig.replies[-1]["error"]["message"])
+        )
+        assert not emu.arm.cause and emu.arm.faults & BoardFault.OVERTEMP  # cool, latched
+        rig.send("reset")
+        reset = rig.k
+        rig.tick(2)
+        reply = rig.replies[-1]
+        assert reply["ok"] and reply["boards"] == "cleared" and reply["applied_tick"] == reset + 1
+        assert not emu.arm.faults & BoardFault.OVERTEMP and sup.faults.active == []
+
+
+@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+def test_a_new_fault_while_the_clear_is_checked_is_not_cleared(pair: Any) -> None:
+    with stepped(pair, f"emulator.faults.finger_range_v={NARROW}") as rig:
+        faulted_by_a_rejected_release(rig)
+        rig.send("reset")
+        rig.send("estop")  # on the same tick, after the reset
+        rig.tick()
+        assert rig.replies[0]["error"]["code"] == "faulted", rig.replies
+        assert rig.replies[0]["error"]["message"] == (
+            "reset aborted: estop raised after the boards were sent CLEAR_FAULTS"
+        )
+        rig.tick(3)
+        assert rig.sup.mode is Mode.FAULT and "estop" in rig.sup.faults.active
+
+
+def test_a_fault_whose_cause_goes_while_the_reset_waits_is_cleared() -> None:
+    """AMP_FAULT from 0.1 s to 0.3 s of plant time: the reset's CLEAR_FAULTS does not
+    clear it, but once its cause is gone the board says so at once (its FAULTS changed),
+    within the reset's 0.5 s: the reset succeeds then."""
+    with stepped(
+        can_pair,
+        "emulator.faults.board_fault=amp_fault",
+        "emulator.faults.board_fault_at_s=0.1",
+        "emulator.faults.board_fault_s=0.2",
+    ) as rig:
+        emu = rig.emu
+        rig.until(lambda: rig.sup.mode is Mode.FAULT)
+        amp = int(BoardFault.AMP_FAULT)
+        assert emu.arm.faults & amp and emu.arm.applied_mv == 0
+        rig.send("reset")  # CLEAR_FAULTS while the amplifier's input is on: it stays
+        rig.tick(2)
+        assert emu.arm.faults & amp
+        assert not rig.replies
+        gone = rig.k + rig.until(lambda: not emu.arm.faults & amp)  # with its cause
+        assert emu.rig.t_s == pytest.approx(0.3, abs=0.003)
+        (reply,) = rig.replies  # on that tick: the status at once answered the clear
+        assert reply["ok"] and reply["boards"] == "cleared", reply
+        assert reply["applied_tick"] == gone - 1 and rig.sup.mode is Mode.INACTIVE
