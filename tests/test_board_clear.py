@@ -24,12 +24,17 @@ from typing import Any
 import pytest
 
 from gripd.api.client import Client
-from gripd.drivers.base import SensorStatus
-from gripd.drivers.boards import BoardDriver
+from gripd.config import SerialDriverConfig
+from gripd.drivers.base import Command, SensorStatus
+from gripd.drivers.boards import TX_BUSY, TX_OK, BoardDriver
 from gripd.drivers.protocol import (
+    ARM_STATUS_ID,
     FINGER_STATUS_ID,
     PROTOCOL_VERSION,
+    SYNC_ID,
     BoardFault,
+    SyncFlags,
+    decode_sync,
     encode_arm_status,
 )
 from gripd.recording import read_recording
@@ -42,6 +47,7 @@ from tests.wire_helpers import (
     EmulatorPeer,
     SteppedRig,
     can_pair,
+    load_cfg,
     serial_pair,
 )
 
@@ -51,6 +57,8 @@ NARROW = "0.1"
 _OUT_OF_RANGE = int(BoardFault.CMD_OUT_OF_RANGE)
 _ESTOP_ACTIVE = int(BoardFault.ESTOP_ACTIVE)
 _BOARD_FAULT = int(SensorStatus.BOARD_FAULT)
+_CLEAR_SYNC = int(SyncFlags.CLEAR_FAULTS)
+_ESTOP_SYNC = int(SyncFlags.ESTOP)
 #: reset's wait for the readings after the clear: 0.5 s of 2 ms ticks
 VERIFY_TICKS = 250
 
@@ -128,6 +136,7 @@ def test_a_rejected_command_is_cleared_by_reset_without_a_restart(tmp_path: Path
     events = read_recording(d.out / "recording.mcap").events
     (asked,) = [ev for ev in events if ev["name"] == "clear_faults_sent"]
     period_s = 0.002
+    print(f"cleared: {asked['detail']} at tick {round(asked['t_s'] / period_s)}; {reply}")
     assert "finger: cmd_out_of_range" in asked["detail"], asked
     assert round(asked["t_s"] / period_s) + 1 == reply["applied_tick"], (asked, reply)
 
@@ -146,6 +155,7 @@ def test_a_fault_the_boards_do_not_clear_is_still_refused(tmp_path: Path) -> Non
         reply = c.call(RIG, "reset")
         assert reply["error"]["code"] == "cause_present", reply
         message = reply["error"]["message"]
+        print(f"refused: {reply}")
         assert message.startswith("the boards were sent CLEAR_FAULTS, but 0.5 s later: "), message
         assert "board_fault (arm: amp_fault" in message, message
         st = c.call(RIG, "status")
@@ -310,3 +320,73 @@ def test_a_fault_whose_cause_goes_while_the_reset_waits_is_cleared() -> None:
         (reply,) = rig.replies  # on that tick: the status at once answered the clear
         assert reply["ok"] and reply["boards"] == "cleared", reply
         assert reply["applied_tick"] == gone - 1 and rig.sup.mode is Mode.INACTIVE
+
+
+class Wire(BoardDriver[SerialDriverConfig]):
+    """The board protocol on no link: what it sends is kept, what it receives is fed by
+    the test; ``result`` is what each send returns."""
+
+    kind = "test"
+    config_type = SerialDriverConfig
+
+    def __init__(self) -> None:
+        super().__init__(load_cfg("driver.kind=serial", "driver.port=/dev/null"))
+        self.sent: list[tuple[int, bytes]] = []
+        self.inbox: list[tuple[int, bytes]] = []
+        self.result = TX_OK
+
+    def _open(self) -> None:
+        pass
+
+    def _close(self) -> None:
+        pass
+
+    def _send(self, arbitration_id: int, data: bytes) -> int:
+        if self.result == TX_OK:
+            self.sent.append((arbitration_id, data))
+        return self.result
+
+    def _receive(self) -> None:
+        for arbitration_id, data in self.inbox:
+            self._on_frame(arbitration_id, data, 0.0)
+        self.inbox.clear()
+
+    def _wait_rx(self, timeout_s: float) -> None:
+        pass
+
+    def sync_flags(self) -> list[int]:
+        """The flags of every SYNC sent."""
+        return [decode_sync(data)[1] for i, data in self.sent if i == SYNC_ID]
+
+
+def test_a_clear_refused_by_a_full_queue_goes_out_in_the_next_sync() -> None:
+    """The SYNC that was to carry the clear is refused (a full transmit queue, then a
+    tick backed off): the clear goes out in the next SYNC sent, and only a status after
+    that one answers it."""
+    d = Wire()
+    d.open()
+    faulted = encode_arm_status(0, _OUT_OF_RANGE, 0, 0, PROTOCOL_VERSION, 0x0100)
+    clean = encode_arm_status(0, 0, 1, 0, PROTOCOL_VERSION, 0x0100)
+    estop = Command(estop=True)
+    d.sync(0)
+    d.inbox.append((ARM_STATUS_ID, faulted))
+    assert d.read().status & _BOARD_FAULT
+    d.write(estop)
+    assert d.clear_faults() is None
+    d.result = TX_BUSY  # the next SYNC refused: the clear did not go out ...
+    d.sync(1)
+    d.inbox.append((ARM_STATUS_ID, clean))  # ... so this is no answer to it
+    assert d.read().status & _BOARD_FAULT
+    d.write(estop)
+    d.result = TX_OK
+    d.sync(2)  # backing off: skipped
+    d.write(estop)
+    assert d.health()["clear_waiting"] == ["arm"] and d.sync_flags() == [_CLEAR_SYNC]
+    d.sync(3)  # the clear, with ESTOP
+    assert d.sync_flags()[-1] == _CLEAR_SYNC | _ESTOP_SYNC
+    assert d.read().status & _BOARD_FAULT  # no status since
+    d.write(estop)
+    d.sync(4)
+    d.inbox.append((ARM_STATUS_ID, clean))
+    assert not d.read().status & _BOARD_FAULT and d.health()["clear_waiting"] == []
+    assert d.sync_flags()[-1] == _ESTOP_SYNC  # CLEAR_FAULTS once
