@@ -49,7 +49,8 @@ EVENT_KINDS = frozenset(KINDS.values())
 #: tells one change: (kind, code, detail, data) -> the event's sequence number
 Teller = Callable[[str, str, str, dict[str, Any]], int]
 
-#: what clears a code: "reset", "reset once the cause is gone", "restart (gripd exits 1)",
+#: what clears a code: "reset", "reset once the cause is gone", a reset that reopens the link
+#: or clears the boards first, "restart (gripd exits 1)",
 #: or, for warnings, what makes them clear themselves
 Clears = str
 #: how a graded warning's figure reads: a fraction, a count per tick, seconds
@@ -77,10 +78,15 @@ class Code:
     @property
     def cause_in_measurement(self) -> bool:
         """``reset`` refuses while the tick's measurement still shows the cause."""
-        return self.clears in (_GONE, _BOARD_CLEAR)
+        return self.clears in (_GONE, _LINK_REOPEN, _BOARD_CLEAR)
 
 
 _GONE: Clears = "reset once the cause is gone"
+#: bus_error: what gripd.handlers.reset does with it (Driver.recover)
+_LINK_REOPEN: Clears = (
+    "reset: it reopens the link (the bus, the port) and clears once the reopened link's "
+    "readings are fresh and show no cause"
+)
 #: board_fault: what gripd.handlers.reset does with it (Driver.clear_faults)
 _BOARD_CLEAR: Clears = (
     "reset: it sends the boards CLEAR_FAULTS and clears once a status of each faulted board, "
@@ -240,7 +246,7 @@ CODE_TABLE: tuple[Code, ...] = (
         "check cabling, termination, bitrate and the interface (ip -details link); "
         "gripctl reset reopens the link (the bus, the port) and brings the rig back once "
         "its readings are fresh",
-        _GONE,
+        _LINK_REOPEN,
     ),
     Code(
         "board_fault",
