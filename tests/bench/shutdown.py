@@ -1,7 +1,7 @@
 """SIGTERM to a running `gripd run`: when zero is written, when all is closed, when it exits.
 
     python -m tests.bench.shutdown [--runs 30] [--sessions 6] [--fuzz-steps 40] [--cycle]
-        [--json PATH]
+        [--against TREE [--group 5]] [--json PATH]
 
 Each run starts `gripd run` on the simulated rig as shipped (configs/sim.yaml: the Zenoh
 API on, here on a free loopback port; recording on; with ``--cycle`` the paper's cycle
@@ -12,7 +12,13 @@ requests each of the API soak's hostile, malformed and valid traffic
 session still connected and its subscribers declared, sends SIGTERM and measures, from
 this process, the time until the process has exited (a blocking ``waitpid`` returns);
 the daemon's ``--stats-json`` gives when, after the signal, zero was written to the
-driver and when the driver, the recording and the I/O process were closed.  Goal
+driver and when the driver, the recording and the I/O process were closed; just before
+the signal, each process's memory from /proc (VmRSS, VmLck, and Locked from smaps_rollup:
+the resident pages of locked mappings, where VmLck counts the mappings' whole size).
+
+``--against TREE`` compares with another checkout of gripd (its own ``.venv``, made by
+``make venv`` there): ``--runs`` of each, interleaved ``--group`` at a time so both see
+the same host; the 1-minute load average is printed for each side.  Goal
 (docs/architecture.md): exit 0 within 100 ms of the signal, p99 over the runs.
 """
 
@@ -34,11 +40,15 @@ import numpy as np
 
 from tests.bench.api_soak import Session, Tally, drive
 from tests.bench.common import free_port, write_json
+from tests.daemon_helpers import io_process, memory
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def one_run(tmp: Path, i: int, sessions: int, fuzz_steps: int, cycle: bool) -> dict[str, Any]:
+def one_run(
+    tree: Path, tmp: Path, i: int, sessions: int, fuzz_steps: int, cycle: bool
+) -> dict[str, Any]:
+    """One daemon of ``tree`` (its own venv's Python), fuzzed, then SIGTERMed."""
     notify = tmp / f"notify-{i}.sock"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(notify))
@@ -46,13 +56,13 @@ def one_run(tmp: Path, i: int, sessions: int, fuzz_steps: int, cycle: bool) -> d
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     clients: list[Session] = []
     cmd = [
-        sys.executable, "-m", "gripd.cli", "run", "--config", str(REPO / "configs/sim.yaml"),
+        _python(tree), "-m", "gripd.cli", "run", "--config", str(tree / "configs/sim.yaml"),
         "--out", str(tmp / f"out-{i}"), "--stats-json", str(stats), "--no-status",
         "--set", f"api.listen=[{endpoint}]", *(["--cycle"] if cycle else []),
     ]  # fmt: skip
     env = dict(os.environ, NOTIFY_SOCKET=str(notify))
     proc = subprocess.Popen(
-        cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        cmd, cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
     )
     try:
         deadline = time.monotonic() + 60
@@ -61,6 +71,8 @@ def one_run(tmp: Path, i: int, sessions: int, fuzz_steps: int, cycle: bool) -> d
             if time.monotonic() > deadline or proc.poll() is not None:
                 raise RuntimeError("gripd never sent READY=1")
         clients, tally = _fuzz(endpoint, sessions, fuzz_steps, seed=1000 * i)
+        mem = {"control": _memory(proc.pid), "io": _memory(io_process(proc.pid))}
+        load = os.getloadavg()[0]
         t0 = time.perf_counter()
         proc.send_signal(15)
         # a blocking waitpid, which returns as soon as the process has exited: Popen.wait
@@ -97,7 +109,28 @@ def one_run(tmp: Path, i: int, sessions: int, fuzz_steps: int, cycle: bool) -> d
         "io_closed_cleanly": st["io_closed_cleanly"],
         "queries": tally.queries,
         "wrong_replies": len(tally.wrong),
+        "memory_kb": mem,
+        "load_1min": load,
     }
+
+
+def _python(tree: Path) -> str:
+    """The tree's own venv (its editable install maps gripd.drivers and gripd.sim there)."""
+    if tree == REPO:
+        return sys.executable
+    python = tree / ".venv/bin/python"
+    if not python.exists():
+        raise SystemExit(f"{python} is missing: run `make venv` in {tree}")
+    return str(python)
+
+
+def _memory(pid: int) -> dict[str, int]:
+    """VmRSS and VmLck (/proc/PID/status) and Locked (smaps_rollup), kB."""
+    out = memory(pid)
+    for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+        if line.startswith("Locked:"):
+            out["locked_resident"] = int(line.split()[1])
+    return out
 
 
 def _fuzz(endpoint: str, n: int, steps: int, seed: int) -> tuple[list[Session], Tally]:
@@ -154,28 +187,66 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="run the paper's cycle too (a SIGTERM while its plot is drawn waits for it)",
     )
+    ap.add_argument(
+        "--against", type=Path, help="another gripd checkout (with its .venv) to compare with"
+    )
+    ap.add_argument("--group", type=int, default=5, help="runs of one tree before the other's")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    trees = [REPO] if args.against is None else [REPO, args.against.resolve()]
+    runs: dict[Path, list[dict[str, Any]]] = {t: [] for t in trees}
     with tempfile.TemporaryDirectory(prefix="gripd-bench-shutdown-") as tmp:
-        runs = []
-        for i in range(args.runs):
-            runs.append(one_run(Path(tmp), i, args.sessions, args.fuzz_steps, args.cycle))
-            print(f"  run {i + 1}: exit {runs[-1]['exit_after_signal_s'] * 1e3:.1f} ms", flush=True)
+        i = 0
+        while any(len(r) < args.runs for r in runs.values()):
+            for tree in trees:
+                for _ in range(min(args.group, args.runs - len(runs[tree]))):
+                    r = one_run(tree, Path(tmp), i, args.sessions, args.fuzz_steps, args.cycle)
+                    runs[tree].append(r)
+                    i += 1
+                    print(
+                        f"  {_label(tree)} run {len(runs[tree])}: exit "
+                        f"{r['exit_after_signal_s'] * 1e3:.1f} ms (load {r['load_1min']:.1f})",
+                        flush=True,
+                    )
+    out = _report(runs[REPO], args, _label(REPO))
+    if args.against is not None:
+        out["against"] = {"tree": str(trees[1]), **_report(runs[trees[1]], args, str(trees[1]))}
+    write_json(args.json, out)
+    return 0
+
+
+def _label(tree: Path) -> str:
+    return "this tree" if tree == REPO else str(tree)
+
+
+def _report(runs: list[dict[str, Any]], args: argparse.Namespace, label: str) -> dict[str, Any]:
+    loads = [r["load_1min"] for r in runs]
     print(
-        f"SIGTERM{' during the cycle' if args.cycle else ''}, API and recording on, "
+        f"{label}: SIGTERM{' during the cycle' if args.cycle else ''}, API and recording on, "
         f"{args.sessions} sessions connected "
-        f"after {args.fuzz_steps} requests each of the soak's traffic, {args.runs} runs (ms):"
+        f"after {args.fuzz_steps} requests each of the soak's traffic, {len(runs)} runs, "
+        f"load average {min(loads):.1f}-{max(loads):.1f} (ms):"
     )
     out: dict[str, Any] = {"runs": runs}
-    for key, label in (
+    for key, label_ in (
         ("zero_after_signal_s", "zero written to the driver"),
         ("closed_after_signal_s", "driver, recording, I/O process closed"),
         ("exit_after_signal_s", "process exited (seen by waitpid)"),
     ):
         a = np.array([r[key] for r in runs]) * 1e3
-        p50, p99 = np.percentile(a, 50), np.percentile(a, 99)
-        out[key] = {"p50_ms": float(p50), "p99_ms": float(p99), "max_ms": float(a.max())}
-        print(f"  {label:<40} p50 {p50:6.1f}  p99 {p99:6.1f}  max {a.max():6.1f}")
+        p50, p90, p99 = np.percentile(a, [50, 90, 99])
+        out[key] = {
+            "p50_ms": float(p50), "p90_ms": float(p90), "p99_ms": float(p99),
+            "max_ms": float(a.max()),
+        }  # fmt: skip
+        print(f"  {label_:<40} p50 {p50:6.1f}  p90 {p90:6.1f}  p99 {p99:6.1f}  max {a.max():6.1f}")
+    for proc in ("control", "io"):
+        mem = {k: np.median([r["memory_kb"][proc][k] for r in runs]) / 1024 for k in _MEM}
+        out[f"{proc}_memory_mb"] = mem
+        print(
+            f"  {proc + ' process memory (median, MB)':<40} "
+            + "  ".join(f"{name} {mem[k]:.1f}" for k, name in _MEM.items())
+        )
     zero = all(r["last_voltages_v"] == [0.0, 0.0] for r in runs)
     clean = all(r["io_closed_cleanly"] for r in runs)
     p99 = out["exit_after_signal_s"]["p99_ms"]
@@ -185,8 +256,11 @@ def main(argv: list[str] | None = None) -> int:
         f"queries with the wrong number of replies: {wrong} of {sum(r['queries'] for r in runs)}"
         f"; exit within 100 ms (p99): {'met' if p99 <= 100 else 'NOT met'} ({p99:.0f} ms)"
     )
-    write_json(args.json, out)
-    return 0
+    return out
+
+
+#: the memory figures printed, by their key in :func:`_memory`
+_MEM = {"rss": "VmRSS", "locked": "VmLck", "locked_resident": "Locked"}
 
 
 if __name__ == "__main__":
