@@ -123,6 +123,13 @@ class Channels:
     def __init__(self, buf: memoryview, layout: Layout, *, init: bool) -> None:
         a, b, c, d, e = layout.offsets()
         self.layout = layout
+        if init:
+            # every page in memory now (a new buffer is zeros anyway): the control
+            # process's mlockall locks only pages in memory and those touched later
+            # (MCL_ONFAULT), and the tick ring's would each fault on first write in the
+            # loop (~12 a second, until the ring has gone round once)
+            for i in range(0, len(buf), mmap.PAGESIZE):
+                buf[i] = 0
         self.ticks = TickRing(buf[a:b], layout.ticks, init=init)
         self.events = MessageRing(buf[b:c], layout.events, layout.event_size, init=init)
         self.commands = MessageRing(buf[c:d], layout.commands, layout.command_size, init=init)

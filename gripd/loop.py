@@ -29,8 +29,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
 import gc
 import os
+import resource
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -150,7 +152,7 @@ class RealtimeReport:
         return any(name == "sched_fifo" and ok for name, ok, _ in self.steps)
 
 
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 
 def realtime_setup(cfg: LoopConfig) -> RealtimeReport:
@@ -171,17 +173,66 @@ def realtime_setup(cfg: LoopConfig) -> RealtimeReport:
         except OSError as exc:
             rep.add("affinity", False, f"refused: {exc.strerror}")
     if cfg.mlock:
-        libc_name = ctypes.util.find_library("c")
+        _lock_memory(rep)
+    return rep
+
+
+def _lock_memory(rep: RealtimeReport, libc: Any = None) -> None:
+    """mlockall with MCL_ONFAULT, the heap populated: what the process uses is locked, the
+    reserves it never touched are not read in to be locked.
+
+    Plain ``MCL_CURRENT`` populated every mapping, ~270 MB on the simulated rig: 128 MB of
+    it the two OpenBLAS copies' buffers, ~50 MB their library text, none of which the loop
+    touches, and the kernel then took ~45 ms to unlock and free it all at exit.  With
+    ``MCL_ONFAULT`` the pages in memory are locked and the others as they are touched;
+    the heap (see :func:`_populate_heap`) is then populated in full as before, so the
+    loop does not fault in the interpreter's arenas page by page.  Kernels before 4.4
+    refuse the flag (EINVAL): every mapping is then populated as before.
+    """
+    if libc is None:
         try:
-            libc = ctypes.CDLL(libc_name, use_errno=True)
-            if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
-                err = ctypes.get_errno()
-                rep.add("mlockall", False, f"refused: {os.strerror(err)}")
-            else:
-                rep.add("mlockall", True, "current and future pages locked")
+            libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
         except OSError as exc:
             rep.add("mlockall", False, f"unavailable: {exc}")
-    return rep
+            return
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+        mb = _populate_heap(libc) / 2**20
+        rep.add("mlockall", True, f"pages in memory and touched later; heap ({mb:.0f} MB) in full")
+        return
+    err = ctypes.get_errno()
+    if err == errno.EINVAL and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+        rep.add("mlockall", True, "current and future pages locked (MCL_ONFAULT refused)")
+        return
+    rep.add("mlockall", False, f"refused: {os.strerror(ctypes.get_errno())}")
+
+
+#: anonymous mappings up to this size are the heap (the interpreter's 1 MiB arenas,
+#: merged when adjacent, and malloc's larger blocks); larger ones are reserves that
+#: libraries map and may never use (OpenBLAS: 64 MB and 2 x 32 MB)
+_HEAP_MAPPING_MAX = 8 * 2**20
+
+
+def _populate_heap(libc: Any) -> int:
+    """``mlock`` (which reads in, unlike MCL_ONFAULT) the heap, the stack and anonymous
+    writable mappings up to ``_HEAP_MAPPING_MAX``; returns the bytes so locked."""
+    libc.mlock.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
+    total = 0
+    with open("/proc/self/maps", encoding="ascii") as maps:
+        for line in maps:
+            fields = line.split()
+            name = fields[5] if len(fields) > 5 else ""
+            if not fields[1].startswith("rw") or name not in ("", "[heap]", "[stack]"):
+                continue
+            start, end = (int(x, 16) for x in fields[0].split("-"))
+            if (name or end - start <= _HEAP_MAPPING_MAX) and libc.mlock(start, end - start) == 0:
+                total += end - start
+    return total
+
+
+def _thread_faults() -> tuple[int, int]:
+    """The calling thread's (minor, major) page faults so far."""
+    use = resource.getrusage(resource.RUSAGE_THREAD)
+    return use.ru_minflt, use.ru_majflt
 
 
 class ControlLoop:
@@ -220,6 +271,9 @@ class ControlLoop:
         self.run_wall_s = 0.0
         self.run_cpu_s = 0.0
         self.run_thread_cpu_s = 0.0
+        #: page faults of the control thread in the last run (minor: a page not yet
+        #: mapped, major: one read from disk); a locked working set takes none
+        self.run_thread_faults = (0, 0)
         self._stop = False
         #: why the loop was asked to stop ("signal", "io_died", ...), None if it was not
         self.stop_reason: str | None = None
@@ -251,6 +305,8 @@ class ControlLoop:
             "run_wall_s": self.run_wall_s,
             "run_cpu_s": self.run_cpu_s,
             "run_thread_cpu_s": self.run_thread_cpu_s,
+            "run_thread_minor_faults": self.run_thread_faults[0],
+            "run_thread_major_faults": self.run_thread_faults[1],
             "wake_latency": self.wake.summary(),
             "compute": self.compute.summary(),
             "late_by_a_period": self.wake.count_above(self.period_s),
@@ -273,6 +329,7 @@ class ControlLoop:
         t0 = self.clock()
         cpu0 = time.process_time()
         thread0 = time.thread_time()
+        faults0 = _thread_faults()
         try:
             if self.virtual:
                 self._run_virtual(max_ticks, until, start_tick)
@@ -284,6 +341,8 @@ class ControlLoop:
             self.run_wall_s = self.clock() - t0
             self.run_cpu_s = time.process_time() - cpu0
             self.run_thread_cpu_s = time.thread_time() - thread0
+            faults = _thread_faults()
+            self.run_thread_faults = (faults[0] - faults0[0], faults[1] - faults0[1])
             if self.gc_freeze:
                 gc.enable()
                 gc.unfreeze()

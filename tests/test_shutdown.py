@@ -6,15 +6,21 @@ the step does what it is for, whatever the host's speed.
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import json
+import mmap
 import os
 import resource
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from gripd.daemon import _renice
+from gripd.loop import RealtimeReport, _lock_memory
 
 #: a niced process with a second thread (the I/O process's are niced the same way)
 _NICED = """
@@ -52,3 +58,108 @@ def test_the_io_process_is_reniced_on_every_thread() -> None:
     finally:
         child.kill()
         child.wait(10)
+
+
+#: a process that maps, before the real-time set-up, a reserve it never touches (as
+#: OpenBLAS maps its buffers) and an arena-sized mapping it has not touched yet, each
+#: between PROT_NONE guard pages (so the kernel cannot merge them with a neighbour),
+#: and gripd's rings; then touches one page of the reserve
+_LOCKED = """
+import ctypes, json, mmap, sys
+from gripd.config import LoopConfig
+from gripd.ipc import Layout, SharedChannels
+from gripd.loop import realtime_setup
+MB, PAGE = 1 << 20, mmap.PAGESIZE
+block = mmap.mmap(-1, PAGE + 64 * MB + PAGE + MB + PAGE, flags=mmap.MAP_PRIVATE)
+base = ctypes.addressof(ctypes.c_char.from_buffer(block))
+libc = ctypes.CDLL(None, use_errno=True)
+libc.mprotect.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+for guard in (0, PAGE + 64 * MB, PAGE + 64 * MB + PAGE + MB):
+    assert libc.mprotect(base + guard, PAGE, 0) == 0  # PROT_NONE
+shared = SharedChannels(Layout())
+ring = ctypes.addressof(ctypes.c_char.from_buffer(shared._map))
+report = realtime_setup(LoopConfig(priority=0, mlock=True)).as_dict()
+block[PAGE] = 1
+print(json.dumps({"report": report, "reserve": base + PAGE, "heap": base + PAGE + 64 * MB + PAGE,
+                  "ring": ring, "ring_bytes": len(shared._map)}), flush=True)
+sys.stdin.read()
+"""
+
+
+def _mapping(pid: int, addr: int) -> dict[str, int]:
+    """Size, Rss and Locked (kB) of the mapping of process ``pid`` that holds ``addr``."""
+    found: dict[str, int] | None = None
+    for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+        head = line.split()[0]
+        if "-" in head and not head.endswith(":"):
+            start, end = (int(x, 16) for x in head.split("-"))
+            found = {"size": (end - start) // 1024} if start <= addr < end else None
+        elif found is not None and head in ("Rss:", "Locked:"):
+            found[head[:-1].lower()] = int(line.split()[1])
+            if len(found) == 3:
+                return found
+    raise AssertionError(f"no mapping of {pid} holds {addr:#x}")
+
+
+def test_mlockall_locks_what_is_in_memory_and_the_heap_not_an_untouched_reserve() -> None:
+    child = subprocess.Popen(
+        [sys.executable, "-c", _LOCKED], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert child.stdout is not None
+        got = json.loads(child.stdout.readline())
+        if not got["report"]["mlockall"]["ok"]:
+            pytest.skip(f"mlockall here: {got['report']['mlockall']['detail']}")
+        reserve = _mapping(child.pid, got["reserve"])
+        heap = _mapping(child.pid, got["heap"])
+        ring = _mapping(child.pid, got["ring"])
+    finally:
+        child.kill()
+        child.wait(10)
+    page_kb = mmap.PAGESIZE // 1024
+    # plain MCL_CURRENT read in all 64 MB: only the page touched after is in memory
+    assert reserve["size"] == 64 * 1024
+    assert reserve["rss"] == reserve["locked"] == page_kb, reserve
+    # the heap in full, as before; the rings (the tick ring's pages would each fault
+    # on their first write in the loop)
+    assert heap["size"] == heap["rss"] == heap["locked"] == 1024, heap
+    assert ring["rss"] == ring["locked"] == ring["size"] >= got["ring_bytes"] / 1024, ring
+
+
+class _Libc:
+    """libc's mlockall and mlock as a kernel without MCL_ONFAULT (Linux < 4.4) answers."""
+
+    def __init__(self, err: int) -> None:
+        self.err = err
+        self.flags: list[int] = []
+        self.mlock = _Mlock()
+
+    def mlockall(self, flags: int) -> int:
+        self.flags.append(flags)
+        if flags & 4 or self.err == errno.EPERM:
+            ctypes.set_errno(self.err)
+            return -1
+        return 0
+
+
+class _Mlock:
+    argtypes: list[Any]
+
+    def __call__(self, addr: int, size: int) -> int:
+        raise AssertionError("mlock is for the MCL_ONFAULT path only")
+
+
+def test_a_kernel_without_mcl_onfault_gets_the_plain_flags_reported() -> None:
+    old = _Libc(errno.EINVAL)
+    rep = RealtimeReport()
+    _lock_memory(rep, old)
+    assert old.flags == [7, 3]
+    assert rep.as_dict()["mlockall"] == {
+        "ok": True,
+        "detail": "current and future pages locked (MCL_ONFAULT refused)",
+    }
+    denied = _Libc(errno.EPERM)
+    rep = RealtimeReport()
+    _lock_memory(rep, denied)
+    assert denied.flags == [7]
+    assert rep.as_dict()["mlockall"] == {"ok": False, "detail": "refused: Operation not permitted"}

@@ -152,6 +152,12 @@ def report(label: str, r: dict[str, Any]) -> dict[str, Any]:
         f"  gripd compute per tick: p50 {comp['p50_us']:.0f} µs, p99 {comp['p99_us']:.0f} µs, "
         f"p99.9 {comp['p99_9_us']:.0f} µs, max {comp['max_us']:.0f} µs (goal p99 <= 50 µs)"
     )
+    if "run_thread_minor_faults" in g:
+        print(
+            f"  gripd control thread's page faults in the loop: minor "
+            f"{g['run_thread_minor_faults']}, major {g['run_thread_major_faults']} "
+            f"(mlockall: {r['gripd']['realtime'].get('mlockall', {}).get('detail')})"
+        )
     cyc = r["gripd"].get("cycle") or {}
     if cyc:
         print(
