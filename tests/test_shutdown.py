@@ -86,6 +86,10 @@ sys.stdin.read()
 """
 
 
+#: a transparent huge page (x86-64, arm64 with 4 kB pages)
+_HUGE_PAGE_KB = 2048
+
+
 def _mapping(pid: int, addr: int) -> dict[str, int]:
     """Size, Rss and Locked (kB) of the mapping of process ``pid`` that holds ``addr``."""
     found: dict[str, int] | None = None
@@ -117,9 +121,11 @@ def test_mlockall_locks_what_is_in_memory_and_the_heap_not_an_untouched_reserve(
         child.kill()
         child.wait(10)
     page_kb = mmap.PAGESIZE // 1024
-    # plain MCL_CURRENT read in all 64 MB: only the page touched after is in memory
+    # plain MCL_CURRENT read in all 64 MB: only the page touched after is in memory (or
+    # the transparent huge page around it, on a host whose THP is "always")
     assert reserve["size"] == 64 * 1024
-    assert reserve["rss"] == reserve["locked"] == page_kb, reserve
+    assert reserve["rss"] == reserve["locked"], reserve
+    assert page_kb <= reserve["rss"] <= _HUGE_PAGE_KB, reserve
     # the heap in full, as before; the rings (the tick ring's pages would each fault
     # on their first write in the loop)
     assert heap["size"] == heap["rss"] == heap["locked"] == 1024, heap
