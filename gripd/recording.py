@@ -705,10 +705,15 @@ class Recorder:
             return self._base.with_suffix(".mcap")
         return self._base.with_name(f"{self._base.name}-{part:04d}.mcap")
 
+    def _own_names(self) -> re.Pattern[str]:
+        """The names of this recording's files: ``BASE.mcap`` or ``BASE-NNNN.mcap``."""
+        assert self._base is not None
+        return re.compile(re.escape(self._base.name) + r"(-\d{4,})?\.mcap")
+
     def _prepare(self) -> None:
         """An earlier recording under the same name (its parts would read as ours): remove it."""
         assert self._base is not None
-        pattern = re.compile(re.escape(self._base.name) + r"(-\d{4,})?\.mcap")
+        pattern = self._own_names()
         folder = self._base.parent
         try:
             stale = [p for p in folder.iterdir() if pattern.fullmatch(p.name)]
@@ -807,29 +812,37 @@ class Recorder:
         """Delete the oldest files of this folder's recordings beyond the limits; the file
         being written counts, and is never deleted.
 
-        This run's parts go by their number, after every other file of the prefix (earlier
-        runs, oldest modified first). A part's mtime does not order it: the filesystem's
-        coarse timestamps make parts written within one kernel tick equal, and the wall clock
-        can step back."""
+        This run's parts (the only files named like them: ``_prepare`` removed the
+        others) go by their number, after every other file of the prefix (earlier runs,
+        oldest modified first).  A part's mtime does not order it: the filesystem's coarse
+        timestamps make parts written within one kernel tick equal, and the wall clock can
+        step back.  Nor does the feed side's state, which changes while this runs: the
+        part with the highest number is the one being written (or the last one)."""
         p = self.policy
         if self._base is None or (p.keep_files is None and p.keep_mb is None):
             return
         prefix = self._base.name.split("-", 1)[0]
-        folder = self._base.parent
-        current = self._file.path if self._file is not None else None
-        ours = {path: i for i, path in enumerate([*self.files, current])}
+        own = self._own_names()
+        files: list[tuple[tuple[int, int, str], int, Path]] = []
         try:
-            files = sorted(
-                (
-                    (1, ours[q], "") if q in ours else (0, q.stat().st_mtime_ns, q.name),
-                    q.stat().st_size,
-                    q,
-                )
-                for q in folder.iterdir()
-                if q.name.startswith(prefix) and q.suffix == ".mcap"
-            )
+            entries = list(self._base.parent.iterdir())
         except OSError:
             return
+        for q in entries:
+            if not (q.name.startswith(prefix) and q.suffix == ".mcap"):
+                continue
+            try:
+                st = q.stat()
+            except OSError:
+                continue  # gone meanwhile
+            m = own.fullmatch(q.name)
+            if m is not None:
+                key = (1, int(m.group(1)[1:]) if m.group(1) else 0, "")
+            else:
+                key = (0, st.st_mtime_ns, q.name)
+            files.append((key, st.st_size, q))
+        files.sort()
+        newest = files[-1][2] if files and files[-1][0][0] == 1 else None
         total = sum(size for _, size, _ in files)
         count = len(files)
         for _, size, q in files:
@@ -838,7 +851,7 @@ class Recorder:
             )
             if not over:
                 break
-            if q == current:
+            if q == newest:
                 continue
             try:
                 q.unlink()

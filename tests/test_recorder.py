@@ -6,6 +6,7 @@ every tick exactly once, with each event in the file of its tick.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -141,7 +142,7 @@ def test_retention_orders_this_runs_parts_by_number_not_by_mtime(tmp_path: Path)
     for first in range(0, 5000, 25):
         rec.add_rows(_rows(first, 25))
         for part in rec.files:
-            if part.exists():
+            with contextlib.suppress(FileNotFoundError):  # retention deletes it meanwhile
                 os.utime(part, (moment, moment))
     rec.close()
     left = sorted(p.name for p in tmp_path.glob("*.mcap"))
