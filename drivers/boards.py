@@ -539,7 +539,8 @@ class BoardDriver(Driver, Generic[LinkConfig]):
         return (errors + self.link_errors(), self.cmd_confirmed, self.cmd_unconfirmed)
 
     def link_errors(self) -> int:
-        """The transport's own error count (error frames, read errors), for counters()."""
+        """The transport's own error count, for counters(): CAN error frames and read
+        errors; serial frames failing CRC or COBS, malformed or oversized, and read errors."""
         return 0
 
     def health(self) -> dict[str, Any]:

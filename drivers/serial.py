@@ -147,6 +147,10 @@ class SerialDriver(BoardDriver[SerialDriverConfig]):
         except (OSError, ValueError):
             pass  # the next receive reports the port
 
+    def link_errors(self) -> int:
+        d = self.decoder
+        return d.crc_errors + d.cobs_errors + d.malformed + d.oversize + self.rx_errors
+
     def health(self) -> dict[str, Any]:
         h = super().health()
         # the decoder's counters (frames_ok, crc_errors, cobs_errors, ...) and the port's

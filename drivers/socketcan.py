@@ -376,6 +376,9 @@ class SocketCanDriver(BoardDriver[SocketCanDriverConfig]):
             if state & CAN_ERR_CRTL_ACTIVE:
                 self.error_passive = False
 
+    def link_errors(self) -> int:
+        return self.error_frames + self.rx_errors
+
     def _end_bus_off(self) -> None:
         self.bus_off = False
         self.bus_off_recoveries += 1

@@ -304,7 +304,8 @@ CODE_TABLE: tuple[Code, ...] = (
         "bus_errors",
         "warning",
         f"more than {_BUS[0]:g} link errors per tick in a second (refused or busy sends, "
-        "frames of a wrong length)",
+        "frames of a wrong length, CAN error frames, serial frames failing their CRC or "
+        "framing, read errors)",
         "check cabling, termination and bitrate, and what else is on the bus",
         _ITSELF,
         *_BUS,

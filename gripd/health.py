@@ -10,7 +10,8 @@ figure hovering at the threshold does not flap.  The figures:
 * ``overruns``: skipped deadlines per deadline passed (ControlLoop.overruns);
 * ``readings_lost``: sensor readings not fresh or sampled before their tick, per
   reading (SafetyMonitor.arm_lost/finger_lost, Supervisor.late_readings);
-* ``bus_errors``: the driver's link errors per deadline (Driver.counters);
+* ``bus_errors``: the driver's link errors per deadline (Driver.counters: refused
+  sends, wrong lengths, CAN error frames, serial CRC and framing errors);
 * ``commands_unconfirmed``: the boards' status frames whose LAST_CMD_COUNTER lags
   ours, per status frame (Driver.counters);
 * ``io_lag``: seconds of ticks the I/O process has yet to take (the tick ring).

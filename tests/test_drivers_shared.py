@@ -221,6 +221,7 @@ class DriverContract:
         peer.inject_raw(d, bytes(bad))
         m = d.read()
         assert d.decoder.crc_errors == 1
+        assert d.counters()[0] == 1  # a link error for the bus_errors warning (gripd.health)
         assert not m.arm_fresh and m.encoder_counts != 424_242
         d.write(ARM_ON)
         emu.set_knobs(drop_probability=0.0)
@@ -334,6 +335,7 @@ class TestSocketCanVirtual(DriverContract):
         assert m.arm_fresh and m.status == 0
         bus = d.health()["bus"]
         assert bus["error_frames"] == 7
+        assert d.counters()[0] == 7  # link errors for the bus_errors warning (gripd.health)
         assert bus["error_classes"] == {"protocol": 7, "bus_error": 7}
 
     def test_bus_off_recover_policy_reports_only_while_off(self, make_pair: MakePair) -> None:
