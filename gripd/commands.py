@@ -67,8 +67,6 @@ class Verb:
     quiet: bool = False
     #: error codes the control thread may answer it with, beyond its arguments' checks
     errors: tuple[str, ...] = ()
-    #: what its reply carries besides ok/applied_tick/applied_t_s/mode
-    reply: tuple[str, ...] = ()
     #: the API answers it itself (``status``, ``faults``, ``config``); never queued
     read: bool = False
     #: sent by gripd's own I/O process only: no API key, no gripctl command
@@ -109,7 +107,6 @@ VERB_TABLE: tuple[Verb, ...] = (
         "the whole grasp-and-move cycle, these fields over the configured ones",
         args=_sequence_args(),
         errors=("not_active", "busy", "out_of_range", "bad_argument"),
-        reply=("step",),
     ),
     Verb(
         "move",
@@ -119,7 +116,6 @@ VERB_TABLE: tuple[Verb, ...] = (
             Arg("duration_s", "number", "duration of the move (s)", 0.05, 600.0),
         ),
         errors=("not_active", "busy"),
-        reply=("from_rad", "to_rad", "until_s"),
     ),
     Verb(
         "torque",
@@ -129,7 +125,6 @@ VERB_TABLE: tuple[Verb, ...] = (
             Arg("duration_s", "number", "duration of the ramp (s)", 0.0, 600.0, default=1.0),
         ),
         errors=("not_active", "busy"),
-        reply=("from_nm", "to_nm", "until_s"),
     ),
     Verb(
         "release",
@@ -153,7 +148,6 @@ VERB_TABLE: tuple[Verb, ...] = (
             ),
         ),
         errors=("not_active",),
-        reply=("voltage_v", "until_s"),
     ),
     Verb(
         "estop",
@@ -165,14 +159,12 @@ VERB_TABLE: tuple[Verb, ...] = (
         "fault -> inactive once the cause is gone (a link fault: the link reopened first; "
         "a board fault: the boards sent CLEAR_FAULTS first)",
         errors=("cause_present", "busy", "faulted"),
-        reply=("link", "boards"),
     ),
     Verb(
         "tare",
         "zero the strain gauge (not in contact, not moving); replies when done",
         args=(Arg("ticks", "integer", "ticks to average", 1, 5000, default=50),),
         errors=("not_ready", "in_contact", "moving", "busy", "no_data", "faulted"),
-        reply=("offset_counts", "samples", "saved", "file", "save_error"),
     ),
     Verb(
         "setpoint",
