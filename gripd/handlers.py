@@ -200,7 +200,7 @@ def reset(sup: Supervisor, req: Request, a: Args) -> Reply | None:
             sup.emit("info", "link_not_reopened", why)
             raise _refuse(sup, present, f" (the link was not reopened: {why})")
         sup.emit("info", "link_reopened", f"{sup.driver.kind}: reopened by reset")
-        sup.recovery.start(req, max(1, round(RECOVER_VERIFY_S / sup.period_s)), "link")
+        sup.recovery.start(req, "link", sup.period_s)
         return None
     if BOARD_FAULT in present:
         boards = sup.driver.board_faults()
@@ -208,7 +208,7 @@ def reset(sup: Supervisor, req: Request, a: Args) -> Reply | None:
         if why is not None:
             raise _refuse(sup, present, f" ({why})")
         sup.emit("info", "clear_faults_sent", f"CLEAR_FAULTS sent by reset ({boards})")
-        sup.recovery.start(req, max(1, round(RECOVER_VERIFY_S / sup.period_s)), "boards")
+        sup.recovery.start(req, "boards", sup.period_s)
         return None
     if present:
         raise _refuse(sup, present)
@@ -226,7 +226,7 @@ _RECOVERIES = {
 class Recovery:
     """A reset after the link was reopened or the boards were asked to clear their faults:
     answered on the first tick whose readings are fresh and show no fault's cause (the
-    rig goes to INACTIVE), or with ``cause_present`` after ``ticks`` ticks without one."""
+    rig goes to INACTIVE), or with ``cause_present`` after RECOVER_VERIFY_S without one."""
 
     __slots__ = ("done", "left", "request")
 
@@ -237,8 +237,9 @@ class Recovery:
         #: what the reset did: a key of _RECOVERIES
         self.done = "link"
 
-    def start(self, req: Request, ticks: int, done: str) -> None:
-        self.left = ticks
+    def start(self, req: Request, done: str, period_s: float) -> None:
+        """Wait up to RECOVER_VERIFY_S (at least a tick) after ``done``."""
+        self.left = max(1, round(RECOVER_VERIFY_S / period_s))
         self.request = req
         self.done = done
 
