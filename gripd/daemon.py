@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import contextlib
 import json
-import multiprocessing
 import os
+import pickle
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -39,7 +40,7 @@ from gripd.drivers import create_driver
 from gripd.drivers.base import Command, Driver
 from gripd.errors import DriverError, OutputError
 from gripd.health import Health
-from gripd.io_worker import IoSpec, IoWorker, io_process_main
+from gripd.io_worker import IoSpec, IoWorker
 from gripd.ipc import Channels, EventWriter, Layout, SharedChannels, ShmCommandQueue, Wakeup
 from gripd.loop import ControlLoop, RealtimeReport, realtime_setup
 from gripd.notify import SdNotifier, ticks_between_pings
@@ -69,17 +70,13 @@ class _IoHandle:
     def __init__(self, cfg: Config, spec_kw: dict[str, Any], layout: Layout) -> None:
         self.wake = Wakeup()
         self.mode = cfg.loop.io
-        self.proc: multiprocessing.process.BaseProcess | None = None
+        self.proc: subprocess.Popen[bytes] | None = None
         self.thread: threading.Thread | None = None
         if self.mode == "process":
             self.shared: SharedChannels | None = SharedChannels(layout)
             self.channels: Channels = self.shared.channels
-            spec = IoSpec(shm=self.shared.handle(), layout=layout, wake=self.wake.reader, **spec_kw)
-            ctx = multiprocessing.get_context("spawn")
-            self.proc = ctx.Process(
-                target=io_process_main, args=(spec,), name="gripd-io", daemon=True
-            )
-            self.proc.start()
+            spec = IoSpec(shm=self.shared.fd, layout=layout, wake=self.wake.r, **spec_kw)
+            self.proc = _start_io_process(spec)
         else:
             self.shared = None
             self.channels = Channels(memoryview(bytearray(layout.size)), layout, init=True)
@@ -92,7 +89,7 @@ class _IoHandle:
 
     def alive(self) -> bool:
         if self.proc is not None:
-            return self.proc.is_alive()
+            return self.proc.poll() is None
         return self.thread is not None and self.thread.is_alive()
 
     def stop(self, timeout_s: float, hurry: bool = False) -> None:
@@ -101,7 +98,7 @@ class _IoHandle:
 
         ``hurry`` (a signal stopped gripd): the worker does not wait for a cycle's plot.
         """
-        if self.proc is not None and self.proc.pid is not None:
+        if self.proc is not None:
             _renice(self.proc.pid, os.getpriority(os.PRIO_PROCESS, 0))
         # after every event still waiting for room in the ring: the worker stops at it
         stop = json.dumps(
@@ -122,11 +119,13 @@ class _IoHandle:
         """After :meth:`stop`: True when the worker finished within ``timeout_s``."""
         done = True
         if self.proc is not None:
-            self.proc.join(timeout_s)
-            if self.proc.is_alive():
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
                 done = False
                 self.proc.terminate()
-                self.proc.join(1.0)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.proc.wait(1.0)
         elif self.thread is not None:
             self.thread.join(timeout_s)
             done = not self.thread.is_alive()
@@ -134,6 +133,37 @@ class _IoHandle:
             self.shared.close()
         self.wake.close()
         return done
+
+
+#: the I/O process's program: this interpreter with the control process's module path
+#: (the spec follows on its stdin)
+_IO_BOOT = (
+    "import json, sys; sys.path[:] = json.loads(sys.argv[1]); "
+    "from gripd.io_worker import io_process_entry; io_process_entry()"
+)
+
+
+def _start_io_process(spec: IoSpec) -> subprocess.Popen[bytes]:
+    """A fresh interpreter (no fork of this process and its state) that inherits the
+    shared mapping and the wake-up pipe's read end, at the same numbers.
+
+    Not multiprocessing's ``spawn``: it starts a resource tracker, a third process
+    with nothing to track here (the mapping has no name) that systemd would wait for
+    at every stop (its exit came 10-70 ms after gripd's).
+    """
+    assert spec.shm is not None and spec.wake is not None
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _IO_BOOT, json.dumps(sys.path)],
+        stdin=subprocess.PIPE,
+        pass_fds=(spec.shm, spec.wake),
+    )
+    assert proc.stdin is not None
+    # a few kB into an empty pipe: no wait; a child already dead is io_died later
+    with contextlib.suppress(BrokenPipeError):
+        proc.stdin.write(pickle.dumps(spec))
+    with contextlib.suppress(BrokenPipeError):
+        proc.stdin.close()
+    return proc
 
 
 def _renice(pid: int, nice: int) -> None:

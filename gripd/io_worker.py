@@ -20,6 +20,7 @@ import ctypes.util
 import json
 import math
 import os
+import pickle
 import select
 import signal
 import sys
@@ -61,13 +62,14 @@ _BLACKBOX_TOLD = frozenset((WRITTEN, FAILED))
 
 @dataclass
 class IoSpec:
-    """What the I/O worker needs; picklable (passed to a spawned process)."""
+    """What the I/O worker needs; picklable (passed to the I/O process on its stdin)."""
 
-    #: the shared mapping (a DupFd handle), None when the worker is a thread
-    shm: Any
+    #: the shared mapping's descriptor, as the I/O process inherits it; None when the
+    #: worker is a thread
+    shm: int | None
     layout: Layout
-    #: the read end of the wake-up pipe (a multiprocessing Connection survives spawn)
-    wake: Any
+    #: the read end of the wake-up pipe, as the I/O process inherits it
+    wake: int | None
     parent_pid: int
     config: dict[str, Any]
     period_s: float
@@ -699,8 +701,19 @@ def sigterm(workers: list[IoWorker]) -> None:
         w.request_stop(hurry=True)
 
 
+def io_process_entry() -> None:
+    """Where the I/O process starts (gripd.daemon launches it): its IoSpec comes
+    pickled on stdin, written by the control process that started it."""
+    try:
+        # the pipe from the control process that started us (as multiprocessing spawn)
+        spec = pickle.load(sys.stdin.buffer)  # noqa: S301
+    except (EOFError, pickle.UnpicklingError):
+        os._exit(1)  # the control process died before it wrote the whole spec
+    io_process_main(spec)
+
+
 def io_process_main(spec: IoSpec) -> None:
-    """Entry point of the spawned I/O process."""
+    """The I/O process, given its spec."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
@@ -719,8 +732,9 @@ def io_process_main(spec: IoSpec) -> None:
     sys.setswitchinterval(5e-5)
     workers: list[IoWorker] = []
     signal.signal(signal.SIGTERM, lambda _sig, _frame: sigterm(workers))
-    shared = SharedChannels(spec.layout, spec.shm.detach())
-    fd = spec.wake.fileno()
+    assert spec.shm is not None and spec.wake is not None
+    shared = SharedChannels(spec.layout, spec.shm)
+    fd = spec.wake
     os.set_blocking(fd, False)
     worker = IoWorker(spec, shared.channels, fd)
     workers.append(worker)

@@ -25,12 +25,10 @@ import collections
 import contextlib
 import json
 import mmap
-import multiprocessing
 import os
 import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from multiprocessing import reduction
 from typing import Any
 
 from gripd.commands import Reply, Request
@@ -136,34 +134,12 @@ class Channels:
         self.replies = MessageRing(buf[d:e], layout.replies, layout.reply_size, init=init)
 
 
-class ChildFd:
-    """A descriptor for a child spawned with it: ``detach()`` there gives it back.
-
-    ``reduction.DupFd`` is taken when the child's arguments are pickled, that is while
-    multiprocessing spawns it: the descriptor then goes with the new process (spawn's
-    own fd passing).  Taken any earlier, it is served by multiprocessing's resource
-    sharer instead, a thread of this process that lives on, and whose stack and malloc
-    arena the control process's mlockall locks (~72 MB here).
-    """
-
-    def __init__(self, fd: int) -> None:
-        self.fd = fd
-
-    def __reduce__(self) -> tuple[Any, tuple[Any]]:
-        return (_passed, (reduction.DupFd(self.fd),))
-
-
-def _passed(handle: Any) -> Any:
-    """In the child: the handle spawn passed (its ``detach()`` gives the descriptor)."""
-    return handle
-
-
 class SharedChannels:
     """Channels in an anonymous shared mapping (memfd): no name, nothing left behind.
 
-    The creating process hands the descriptor to the I/O process through
-    ``handle()`` (a multiprocessing DupFd, which survives ``spawn``); the
-    memory goes away when the last process that maps it exits, SIGKILL included.
+    The creating process hands the descriptor ``fd`` to the I/O process (inherited
+    at the same number, gripd.daemon); the memory goes away when the last process
+    that maps it exits, SIGKILL included.
     """
 
     def __init__(self, layout: Layout, fd: int | None = None) -> None:
@@ -175,10 +151,6 @@ class SharedChannels:
         self._map = mmap.mmap(fd, layout.size)
         self._view = memoryview(self._map)
         self.channels = Channels(self._view, layout, init=self.owner)
-
-    def handle(self) -> ChildFd:
-        """A picklable handle for a spawned child (its ``detach()`` gives the descriptor)."""
-        return ChildFd(self.fd)
 
     def close(self) -> None:
         # every view into the mapping must go before it can be closed
@@ -198,20 +170,17 @@ class SharedChannels:
 class Wakeup:
     """A pipe the control side pokes (non-blocking) after an event or a reply.
 
-    A multiprocessing Connection pair, so the read end survives being handed to a
-    spawned process; both sides use the raw descriptors (select and os.read/write).
+    Both ends are raw descriptors (select and os.read/write); the read end ``r`` is
+    inherited by the I/O process at the same number.
     """
 
     def __init__(self) -> None:
-        self.reader, self._writer = multiprocessing.Pipe(duplex=False)
-        self.r = self.reader.fileno()
-        self.w = self._writer.fileno()
-        os.set_blocking(self.r, False)
-        os.set_blocking(self.w, False)
+        self.r, self.w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
 
     def close(self) -> None:
-        self.reader.close()
-        self._writer.close()
+        for fd in (self.r, self.w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     def poke(self) -> None:
         try:

@@ -111,7 +111,7 @@ class Daemon:
         )
 
     def pids(self) -> list[int]:
-        """The control process and its children (the I/O process, multiprocessing's helper)."""
+        """The control process and its child, the I/O process."""
         return [self.proc.pid, *children(self.proc.pid)]
 
     def stop(self, timeout_s: float = 20.0) -> tuple[int, str, dict[str, Any]]:

@@ -178,14 +178,14 @@ def set_on_exit(proc: subprocess.Popen[str], event: threading.Event) -> None:
 
 
 def children(pid: int) -> list[int]:
-    """The process's children (gripd's I/O process, multiprocessing's resource tracker)."""
+    """The process's children (gripd's: its I/O process)."""
     return [int(k) for k in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
 
 
 def io_process(pid: int) -> int:
-    """gripd's I/O process among its children (not multiprocessing's resource tracker)."""
+    """gripd's I/O process among its children."""
     for kid in children(pid):
-        if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+        if b"io_process_entry" in Path(f"/proc/{kid}/cmdline").read_bytes():
             return kid
     raise AssertionError("gripd has no I/O process")
 

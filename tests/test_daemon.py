@@ -12,7 +12,7 @@ import pytest
 from gripd.recording import read_recording
 from gripd.ring import Flags
 from gripd.supervisor import Mode
-from tests.daemon_helpers import gripd_run, io_process, run_gripd
+from tests.daemon_helpers import children, gripd_run, io_process, run_gripd
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -30,6 +30,9 @@ def test_ready_watchdog_and_sigterm_zeroes_first_and_exits_0(tmp_path: Path) -> 
         d.wait_for("READY=1")
         for _ in range(5):
             d.wait_for("WATCHDOG=1")
+        # two processes and no third (multiprocessing's resource tracker, once): all
+        # that systemd waits for at a stop
+        assert children(d.proc.pid) == [io_process(d.proc.pid)]
         d.signal(signal.SIGTERM)
         rc, err, stats = d.finish()
     assert rc == 0, err

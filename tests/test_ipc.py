@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import json
-import multiprocessing
+import subprocess
+import sys
 
 from gripd.ipc import Channels, Layout, MessageRing, SharedChannels
 from gripd.ring import FIELD_NAMES, TickRing
@@ -65,29 +66,34 @@ def test_message_ring_fifo_full_and_too_large() -> None:
     assert [ring.pop() for _ in range(5)] == [b"m0", b"m1", b"m2", b"m3", None]
 
 
-def _child(handle: object, layout: Layout) -> None:
-    shared = SharedChannels(layout, handle.detach())  # type: ignore[attr-defined]
-    ch = shared.channels
-    rows, _, _ = ch.ticks.read_since(0)
-    ch.replies.push(
-        json.dumps(
-            {"ticks": rows["tick"].tolist(), "cmd": json.loads(ch.commands.pop() or b"null")}
-        ).encode()
-    )
-    shared.close()
+#: a fresh interpreter, as gripd's I/O process is: the mapping's descriptor inherited
+_CHILD = """
+import json, sys
+from gripd.ipc import Layout, SharedChannels
+shared = SharedChannels(Layout(ticks=64), int(sys.argv[1]))
+ch = shared.channels
+rows, _, _ = ch.ticks.read_since(0)
+cmd = json.loads(ch.commands.pop() or b"null")
+ch.replies.push(json.dumps({"ticks": rows["tick"].tolist(), "cmd": cmd}).encode())
+"""
 
 
-def test_shared_channels_cross_a_spawned_process() -> None:
+def test_shared_channels_cross_a_process_that_inherits_the_descriptor() -> None:
     layout = Layout(ticks=64)
     shared = SharedChannels(layout)
     ch = shared.channels
     for k in range(5):
         ch.ticks.push(*_row(k))
     ch.commands.push(json.dumps({"id": 1, "verb": "status"}).encode())
-    p = multiprocessing.get_context("spawn").Process(target=_child, args=(shared.handle(), layout))
-    p.start()
-    p.join(60)
-    assert p.exitcode == 0
+    done = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(shared.fd)],
+        pass_fds=(shared.fd,),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
     got = json.loads(ch.replies.pop() or b"{}")
     assert got == {"ticks": [0, 1, 2, 3, 4], "cmd": {"id": 1, "verb": "status"}}
     shared.close()
