@@ -10,7 +10,8 @@ half operators, shared memory on as Zenoh ships it), has them send ``--fuzz-step
 requests each of the API soak's hostile, malformed and valid traffic
 (tests/bench/api_soak.py: operators move the arm, grasp, tare, e-stop), then, with every
 session still connected and its subscribers declared, sends SIGTERM and measures, from
-this process, the time until the process has exited (a blocking ``waitpid`` returns);
+this process, the time until the process has exited (a blocking ``waitpid`` returns)
+and until every process it had is gone (pidfds: what systemd's stop waits for);
 the daemon's ``--stats-json`` gives when, after the signal, zero was written to the
 driver and when the driver, the recording and the I/O process were closed; just before
 the signal, each process's memory from /proc (VmRSS, VmLck, and Locked from smaps_rollup:
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import select
 import socket
 import subprocess
 import sys
@@ -40,7 +42,7 @@ import numpy as np
 
 from tests.bench.api_soak import Session, Tally, drive
 from tests.bench.common import free_port, write_json
-from tests.daemon_helpers import io_process, memory
+from tests.daemon_helpers import children, memory
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -55,6 +57,7 @@ def one_run(
     stats = tmp / f"stats-{i}.json"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     clients: list[Session] = []
+    pidfds: list[int] = []
     cmd = [
         _python(tree), "-m", "gripd.cli", "run", "--config", str(tree / "configs/sim.yaml"),
         "--out", str(tmp / f"out-{i}"), "--stats-json", str(stats), "--no-status",
@@ -71,7 +74,11 @@ def one_run(
             if time.monotonic() > deadline or proc.poll() is not None:
                 raise RuntimeError("gripd never sent READY=1")
         clients, tally = _fuzz(endpoint, sessions, fuzz_steps, seed=1000 * i)
-        mem = {"control": _memory(proc.pid), "io": _memory(io_process(proc.pid))}
+        kids = children(proc.pid)
+        io = next(k for k in kids if b"resource_tracker" not in _cmdline(k))
+        mem = {"control": _memory(proc.pid), "io": _memory(io)}
+        # every process of the daemon's, as systemd's stop waits for them all
+        pidfds = [os.pidfd_open(k) for k in kids]
         load = os.getloadavg()[0]
         t0 = time.perf_counter()
         proc.send_signal(15)
@@ -85,8 +92,17 @@ def one_run(
         finally:
             guard.cancel()
         exit_s = time.perf_counter() - t0
+        waiting = list(pidfds)
+        while waiting:
+            ready, _, _ = select.select(waiting, [], [], 30.0)
+            if not ready:
+                raise RuntimeError("a process of gripd's outlived it by 30 s")
+            waiting = [fd for fd in waiting if fd not in ready]
+        all_gone_s = time.perf_counter() - t0
         err = proc.stderr.read() if proc.stderr else ""
     finally:
+        for fd in pidfds:
+            os.close(fd)
         for c in clients:
             c.close()
         if proc.poll() is None:
@@ -100,6 +116,8 @@ def one_run(
     st = json.loads(stats.read_text())
     return {
         "exit_after_signal_s": exit_s,
+        "all_gone_after_signal_s": all_gone_s,
+        "processes": 1 + len(kids),
         "zero_after_signal_s": st["shutdown"]["zero_after_signal_s"],
         "closed_after_signal_s": st["shutdown"]["closed_after_signal_s"],
         "last_voltages_v": [
@@ -122,6 +140,10 @@ def _python(tree: Path) -> str:
     if not python.exists():
         raise SystemExit(f"{python} is missing: run `make venv` in {tree}")
     return str(python)
+
+
+def _cmdline(pid: int) -> bytes:
+    return Path(f"/proc/{pid}/cmdline").read_bytes()
 
 
 def _memory(pid: int) -> dict[str, int]:
@@ -232,6 +254,7 @@ def _report(runs: list[dict[str, Any]], args: argparse.Namespace, label: str) ->
         ("zero_after_signal_s", "zero written to the driver"),
         ("closed_after_signal_s", "driver, recording, I/O process closed"),
         ("exit_after_signal_s", "process exited (seen by waitpid)"),
+        ("all_gone_after_signal_s", "every process of it gone (systemd)"),
     ):
         a = np.array([r[key] for r in runs]) * 1e3
         p50, p90, p99 = np.percentile(a, [50, 90, 99])
@@ -251,6 +274,8 @@ def _report(runs: list[dict[str, Any]], args: argparse.Namespace, label: str) ->
     clean = all(r["io_closed_cleanly"] for r in runs)
     p99 = out["exit_after_signal_s"]["p99_ms"]
     wrong = sum(r["wrong_replies"] for r in runs)
+    procs = sorted({r["processes"] for r in runs})
+    print(f"  processes of the daemon's: {', '.join(map(str, procs))}")
     print(
         f"  last voltages written all zero: {zero}; I/O process closed cleanly: {clean}; "
         f"queries with the wrong number of replies: {wrong} of {sum(r['queries'] for r in runs)}"
