@@ -14,8 +14,6 @@ and supervisor against the emulator in a thread (CAN and serial), tick by tick.
 
 from __future__ import annotations
 
-import json
-import signal
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -39,15 +37,14 @@ from gripd.drivers.protocol import (
 )
 from gripd.recording import read_recording
 from gripd.supervisor import Mode
-from tests.api_helpers import Daemon, gripd_api, wait_until, write_secrets
-from tests.test_emulate_cli import emulate
+from tests.api_helpers import wait_until
 from tests.wire_helpers import (
-    SIM_YAML,
     TEST_OVERRIDES,
     EmulatorPeer,
     SteppedRig,
     can_pair,
     load_cfg,
+    rig_over_a_pty,
     serial_pair,
 )
 
@@ -66,39 +63,6 @@ VERIFY_TICKS = 250
 # --------------------------------------------------------------------------- two processes
 
 
-@contextmanager
-def rig_over_a_pty(
-    tmp_path: Path, *emu_args: str
-) -> Iterator[tuple[Daemon, Client, dict[str, Any]]]:
-    """`gripd emulate --pty` with ``emu_args`` and a `gripd run` with the API on its port;
-    an operator's client; the emulator's stats, filled once both have stopped."""
-    emu_stats = tmp_path / "emu.json"
-    stats: dict[str, Any] = {}
-    with emulate("--config", str(SIM_YAML), "--stats-json", str(emu_stats), *emu_args) as (
-        proc,
-        path,
-    ):
-        # the reset of a fault that stays waits 0.5 s of plant time: a loaded host may
-        # take longer than the default 2 s for those ticks (a harness bound)
-        sets = (
-            "driver.kind=serial",
-            f"driver.port={path}",
-            "loop.clock=stepped",
-            "api.command_timeout_s=60",
-        )
-        with gripd_api(tmp_path, RIG, write_secrets(tmp_path / "secrets"), *sets) as d:
-            c = d.client()
-            try:
-                yield d, c, stats
-            finally:
-                c.close()
-            rc, err, gripd_stats = d.stop()
-            assert rc == 0, err
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == 0
-    stats.update(gripd=gripd_stats, emulator=json.loads(emu_stats.read_text()))
-
-
 def mode_is(c: Client, mode: str) -> dict[str, Any] | None:
     st = c.call(RIG, "status")
     return dict(st) if st["mode"] == mode else None
@@ -108,7 +72,7 @@ def test_a_rejected_command_is_cleared_by_reset_without_a_restart(tmp_path: Path
     """The finger board rejects a 0.2 V release (its range 0.1 V): board_fault.  reset
     sends CLEAR_FAULTS, the rig is inactive on the next tick, and activate drives the
     boards again (a release inside the range is applied)."""
-    with rig_over_a_pty(tmp_path, "--finger-range", NARROW) as (d, c, stats):
+    with rig_over_a_pty(tmp_path, RIG, "--finger-range", NARROW) as (d, c, stats):
         wait_until(lambda: mode_is(c, "inactive"), "sensors verified")
         assert c.call(RIG, "activate")["mode"] == "active"
         assert c.call(RIG, "release", {"voltage_v": -0.2, "duration_s": 0.5})["ok"]
@@ -145,7 +109,7 @@ def test_a_fault_the_boards_do_not_clear_is_still_refused(tmp_path: Path) -> Non
     """The arm board's amplifier faults for good (AMP_FAULT, 0.1 s of plant time in):
     reset sends CLEAR_FAULTS, the boards answer with the fault still there, and 0.5 s
     later the reset is refused with cause_present naming it; the rig stays in fault."""
-    with rig_over_a_pty(tmp_path, "--board-fault", "amp_fault", "--board-fault-at", "0.1") as (
+    with rig_over_a_pty(tmp_path, RIG, "--board-fault", "amp_fault", "--board-fault-at", "0.1") as (
         _d,
         c,
         stats,

@@ -10,10 +10,6 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -22,44 +18,15 @@ import pytest
 
 from gripd.recording import Recording, read_recording
 from gripd.ring import Flags
+from tests.daemon_helpers import GRIPD
 from tests.hil.compare import differences
-from tests.wire_helpers import PAPER_YAML, REPO, SIM_YAML
-
-GRIPD = [sys.executable, "-m", "gripd.cli"]
+from tests.wire_helpers import PAPER_YAML, REPO, SIM_YAML, emulate
 
 
 def run(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*GRIPD, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout_s, check=False
     )
-
-
-@contextmanager
-def emulate(*args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
-    """A running `gripd emulate --pty ...`; yields the process and the pty path gripd opens."""
-    proc = subprocess.Popen(
-        [*GRIPD, "emulate", "--pty", *args],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert proc.stdout is not None
-        path = ""
-        deadline = time.monotonic() + 60.0
-        for line in proc.stdout:  # blocks per line; the process prints two, then serves
-            if line.startswith("gripd emulate: pty "):
-                path = line.split()[-1]
-            if line.startswith("gripd emulate: serving"):
-                break
-            assert time.monotonic() < deadline, "the emulator did not start"
-        assert path.startswith("/dev/"), proc.stderr.read() if proc.stderr else ""
-        yield proc, path
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(10)
 
 
 def assert_clean_error(p: subprocess.CompletedProcess[str], code: int, *needles: str) -> None:

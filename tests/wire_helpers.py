@@ -12,7 +12,10 @@ blocks on the link with a deadline.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+import signal
+import subprocess
 import time
 import tty
 import uuid
@@ -24,6 +27,7 @@ from typing import Any, TypeVar
 import can
 
 from gripd import config as config_mod
+from gripd.api.client import Client
 from gripd.commands import Request
 from gripd.config import Config
 from gripd.drivers.base import Command, Driver, Measurement
@@ -46,6 +50,9 @@ from gripd.metrics import grasp_metrics
 from gripd.sim.emulator import CanLink, Emulator, SerialLink
 from gripd.simulate import VERIFY_TICKS, start_cycle, supervise
 from gripd.supervisor import Mode
+from tests.api_helpers import Daemon as ApiDaemon
+from tests.api_helpers import gripd_api, write_secrets
+from tests.daemon_helpers import GRIPD
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
@@ -545,3 +552,69 @@ def arm_status(frames: list[can.Message]) -> tuple[int, int, int, int, int, int]
     """The last ARM_STATUS among ``frames``, decoded."""
     st = by_id(frames, ARM_STATUS_ID)
     return decode_arm_status(st[-1].data) if st else None
+
+
+# --------------------------------------------------------------------------- two processes
+
+
+@contextmanager
+def emulate(*args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    """A running `gripd emulate --pty ...`; yields the process and the pty path gripd opens."""
+    proc = subprocess.Popen(
+        [*GRIPD, "emulate", "--pty", *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        path = ""
+        deadline = time.monotonic() + 60.0
+        for line in proc.stdout:  # blocks per line; the process prints two, then serves
+            if line.startswith("gripd emulate: pty "):
+                path = line.split()[-1]
+            if line.startswith("gripd emulate: serving"):
+                break
+            assert time.monotonic() < deadline, "the emulator did not start"
+        assert path.startswith("/dev/"), proc.stderr.read() if proc.stderr else ""
+        yield proc, path
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(10)
+
+
+@contextmanager
+def rig_over_a_pty(
+    tmp_path: Path, rig: str, *emu_args: str, gripd_sets: tuple[str, ...] = ()
+) -> Iterator[tuple[ApiDaemon, Client, dict[str, Any]]]:
+    """`gripd emulate --pty` (configs/sim.yaml, lock-step) with ``emu_args`` and a `gripd
+    run` of rig ``rig`` on the stepped clock with the API on its port; an operator's
+    client; the stats of both (``gripd``, ``emulator``), filled once both have stopped."""
+    emu_stats = tmp_path / "emu.json"
+    stats: dict[str, Any] = {}
+    with emulate("--config", str(SIM_YAML), "--stats-json", str(emu_stats), *emu_args) as (
+        proc,
+        path,
+    ):
+        # the reset of a fault that stays waits 0.5 s of plant time: a loaded host may
+        # take longer than the default 2 s for those ticks (a harness bound)
+        sets = (
+            "driver.kind=serial",
+            f"driver.port={path}",
+            "loop.clock=stepped",
+            "api.command_timeout_s=60",
+            *gripd_sets,
+        )
+        with gripd_api(tmp_path, rig, write_secrets(tmp_path / "secrets"), *sets) as d:
+            c = d.client()
+            try:
+                yield d, c, stats
+            finally:
+                c.close()
+            rc, err, gripd_stats = d.stop()
+            assert rc == 0, err
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    stats.update(gripd=gripd_stats, emulator=json.loads(emu_stats.read_text()))
