@@ -56,6 +56,10 @@ class Measurement:
     finger_fresh: bool = False
     #: SensorStatus bits, as a plain int (cheap on the hot path)
     status: int = 0
+    #: the arm's encoder has seen its index since power-up (the last ENCODER frame's
+    #: NOT_HOMED clear; the simulated rig: always).  Not a status bit: a rig that is not
+    #: homed runs, positions counting from the power-up position (the not_homed warning)
+    arm_homed: bool = False
     encoder_counts: int = 0
     adc_code: int = 0
     #: control ticks between the sample and the tick it is read in: > 0 when the loop

@@ -89,6 +89,7 @@ _TICK_DONE_DLC: Final = TICK_DONE.dlc
 # plain ints: IntFlag arithmetic costs microseconds on the hot path
 _ENC_ERROR: Final = int(EncoderStatus.ENCODER_ERROR | EncoderStatus.INDEX_LOST)
 _ENC_WATCHDOG: Final = int(EncoderStatus.WATCHDOG_TRIPPED)
+_ENC_NOT_HOMED: Final = int(EncoderStatus.NOT_HOMED)
 _STR_OPEN: Final = int(StrainStatus.BRIDGE_OPEN)
 _STR_SHORT: Final = int(StrainStatus.BRIDGE_SHORT)
 _STR_SATURATED: Final = int(StrainStatus.ADC_SATURATED)
@@ -426,6 +427,7 @@ class BoardDriver(Driver, Generic[LinkConfig]):
             m.encoder_counts = counts
             m.arm_position_rad = counts * self._resolution_rad
             m.arm_stamp_s = stamp_s
+            m.arm_homed = (status & _ENC_NOT_HOMED) == 0
             self._enc_status = status
         elif arbitration_id == STRAIN_ID:
             if n != _STRAIN_DLC:

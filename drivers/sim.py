@@ -104,7 +104,8 @@ class SimDriver(Driver):
         self.writes = 0
 
     def _open(self) -> None:
-        pass
+        # the simulated rig knows its absolute position: homed from the first reading
+        self._meas.arm_homed = True
 
     def _close(self) -> None:
         pass

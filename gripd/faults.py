@@ -339,6 +339,17 @@ CODE_TABLE: tuple[Code, ...] = (
         "a restart that gets them",
     ),
     Code(
+        "not_homed",
+        "warning",
+        "the arm board's encoder has not seen its index pulse since power-up (ENCODER "
+        "NOT_HOMED): positions, the arm's soft limits and the paper's 0 -> 1.3 rad move "
+        "count from where the arm was at power-up, and the board cannot yet check for "
+        "missed counts (INDEX_LOST)",
+        "make sure the arm was at its zero when the boards were powered (else power them "
+        "again there); the first move across the index homes it (activate is not refused)",
+        "itself, on the first reading whose encoder has seen the index",
+    ),
+    Code(
         "disk_low",
         "warning",
         "less than recording.warn_free_mb left where the recording is written",

@@ -54,7 +54,8 @@ def _status_text(s: Reply) -> str:
             f"t {_num(s.get('t_s'), '.3f')} s  faults {faults}",
             f"arm     θ {_num(arm.get('position_rad'), '+.4f')} rad  "
             f"θ* {_num(arm.get('reference_rad'), '+.4f')} rad  "
-            f"u {_num(arm.get('voltage_v'), '+.3f')} V",
+            f"u {_num(arm.get('voltage_v'), '+.3f')} V  "
+            f"homed {'yes' if arm.get('homed') else 'no'}",
             f"finger  Γ {_num(fin.get('torque_nm'), '+.5f')} N·m  "
             f"Γ* {_num(fin.get('reference_nm'), '+.5f')} N·m  "
             f"u {_num(fin.get('voltage_v'), '+.4f')} V  "

@@ -18,8 +18,10 @@ figure hovering at the threshold does not flap.  The figures:
 
 ``realtime_refused`` is raised once at start (:meth:`Health.realtime`); the I/O
 process raises ``disk_low`` and ``calibration_unsaved`` through the internal
-``health`` verb.  A warning never touches the outputs; it is in the registry, so in
-``state``, ``faults``, the events and systemd's STATUS=.
+``health`` verb; the supervisor raises and clears ``not_homed`` on the tick the arm
+board's readings change it (a state, not a rate: no window, no hysteresis).  A
+warning never touches the outputs; it is in the registry, so in ``state``,
+``faults``, the events and systemd's STATUS=.
 """
 
 from __future__ import annotations

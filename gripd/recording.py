@@ -131,7 +131,10 @@ STATE_SCHEMA: dict[str, Any] = {
         "warnings": {"type": "array", "items": {"type": "string"}},
         "arm": {
             "type": "object",
-            "properties": {k: _NUM_OR_NULL for k in ("position_rad", "reference_rad", "voltage_v")},
+            "properties": {
+                **{k: _NUM_OR_NULL for k in ("position_rad", "reference_rad", "voltage_v")},
+                "homed": {"type": "boolean"},
+            },
         },
         "finger": {
             "type": "object",

@@ -63,6 +63,7 @@ COMPARED = (
 CONTROL_FLAGS = int(Flags.IP | Flags.FP | Flags.IMPACT | Flags.FAULT | Flags.ESTOP)
 _ARM_FRESH, _FINGER_FRESH = int(Flags.ARM_FRESH), int(Flags.FINGER_FRESH)
 _OVERRUN = int(Flags.OVERRUN)
+_HOMED = int(Flags.HOMED)
 
 
 class ReplayError(GripdError):
@@ -106,6 +107,7 @@ class ReplayDriver(Driver):
         meas.arm_fresh = bool(flags & _ARM_FRESH)
         meas.finger_fresh = bool(flags & _FINGER_FRESH)
         meas.status = int(r["sensor_status"])
+        meas.arm_homed = bool(flags & _HOMED)
         late = self._late.get(i)
         if late is not None:
             meas.age_ticks, meas.arm_position_rad = late

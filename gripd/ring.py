@@ -68,6 +68,7 @@ class Flags(IntFlag):
     FAULT = 1 << 5
     ESTOP = 1 << 6
     OVERRUN = 1 << 7  # deadlines were skipped before this tick
+    HOMED = 1 << 8  # the arm's encoder has seen its index (Measurement.arm_homed)
 
 
 def word(buf: memoryview, offset: int) -> ctypes.c_uint64:

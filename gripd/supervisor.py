@@ -58,6 +58,7 @@ SupervisorEvent = dict[str, Any]
 _F_IP, _F_FP, _F_IMPACT = int(Flags.IP), int(Flags.FP), int(Flags.IMPACT)
 _F_ARM_FRESH, _F_FINGER_FRESH = int(Flags.ARM_FRESH), int(Flags.FINGER_FRESH)
 _F_FAULT, _F_ESTOP, _F_OVERRUN = int(Flags.FAULT), int(Flags.ESTOP), int(Flags.OVERRUN)
+_F_HOMED = int(Flags.HOMED)
 
 # module constants: an enum member lookup per use costs on the hot path
 _UNCONFIGURED, _INACTIVE, _ACTIVE, _FAULT = (
@@ -140,6 +141,8 @@ class Supervisor:
         self._in_tick = False
         #: readings sampled before the tick they were used in (skipped deadlines)
         self.late_readings = 0
+        #: the not_homed warning is raised (the arm board's encoder has not seen its index)
+        self._not_homed = False
 
     @property
     def active(self) -> bool:
@@ -307,6 +310,8 @@ class Supervisor:
             m.arm_fresh = m.finger_fresh = False
             self.fault("driver_io", f"read failed: {exc}")
         self.last_meas = m
+        if m.arm_fresh and m.arm_homed == self._not_homed:  # homing changed
+            self._homing(m.arm_homed)
         age = m.age_ticks  # > 0: sampled before deadlines the loop skipped
         if age > 0:
             self.late_readings += 2  # both sensors' (the health warnings' figure)
@@ -337,6 +342,20 @@ class Supervisor:
         elif problem is not None and (mode is _ACTIVE or mode is _INACTIVE):
             self.fault(*problem)
         return m
+
+    def _homing(self, homed: bool) -> None:
+        """not_homed while the arm board's readings say its encoder has not seen the
+        index; cleared on the first that says it has.  Never refuses anything: the
+        positions count from the power-up position meanwhile (docs/api.md, ``homed``)."""
+        self._not_homed = not homed
+        if homed:
+            self.clear_warning("not_homed")
+        else:
+            self.warn(
+                "not_homed",
+                "the arm board's encoder has not seen its index since power-up: "
+                "positions count from the power-up position",
+            )
 
     def _control(self, t: float, m: Measurement) -> None:
         """Stage 3: the sequence and the controllers (zero volts unless ACTIVE), the write."""
@@ -400,6 +419,8 @@ class Supervisor:
             flags |= _F_IMPACT
         if overrun:
             flags |= _F_OVERRUN
+        if m.arm_homed:
+            flags |= _F_HOMED
         step = 0
         if seq is not None:
             step = seq.step  # an IntEnum: packed as its value

@@ -229,7 +229,8 @@ def test_status_faults_config_answer_once_from_the_io_side(alpha: Daemon) -> Non
     try:
         (st,) = replies(c, Keys("alpha").cmd("status"), None)
         assert st["ok"] and st["rig"] == "alpha"
-        assert set(st["arm"]) == {"position_rad", "reference_rad", "voltage_v"}
+        assert set(st["arm"]) == {"position_rad", "reference_rad", "voltage_v", "homed"}
+        assert st["arm"]["homed"] is True  # the simulated rig knows its absolute position
         assert set(st["finger"]) == {"torque_nm", "reference_nm", "voltage_v", "contact"}
         assert {"wake_p99_s", "overruns"} <= set(st["loop"])
         (faults,) = replies(c, Keys("alpha").cmd("faults"), None)

@@ -57,6 +57,7 @@ from gripd.ring import TICK_DTYPE, Flags
 #: telemetry and event messages waiting for the sender (at 25 ticks a batch: ~10 s)
 _SEND_QUEUE = 256
 _IMPACT = int(Flags.IMPACT)
+_HOMED = int(Flags.HOMED)
 _JOIN_S = 1.0
 #: at most one ``wildcard_refused`` event this often (s); every refusal is counted
 _REFUSED_EVENT_S = 1.0
@@ -468,6 +469,7 @@ def state_snapshot(st: Any, rig: str, period_s: float) -> dict[str, Any]:
             "position_rad": num("arm_position_rad"),
             "reference_rad": num("arm_reference_rad"),
             "voltage_v": num("arm_voltage_v"),
+            "homed": bool(int(r.get("flags", 0)) & _HOMED),
         },
         "finger": {
             "torque_nm": num("torque_nm"),
