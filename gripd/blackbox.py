@@ -23,7 +23,8 @@ thread (the pump never waits for the disk); each outcome is reported by
 :meth:`BlackBox.outcomes` for the worker to announce: ``blackbox_written`` with the
 file's tick range, or ``blackbox_failed`` (a full disk, an unwritable folder; the
 partial file is removed).  Beyond ``blackbox_keep_files`` the oldest black-box files of
-the folder are deleted.
+the folder are deleted, oldest by the time in their names (not their mtimes: a coarse
+file-system clock makes them equal, a copied folder makes them anything).
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ _SLACK_S = 1.0
 _SLICE = 64
 _PREFIX = "blackbox-"
 _SAFE = re.compile(r"[^A-Za-z0-9_.-]")
+#: a black-box file's name (:func:`file_name`), its UTC time the first group
+_NAME = re.compile(re.escape(_PREFIX) + r"(\d{8}T\d{6}\.\d{3}Z)-[A-Za-z0-9_.-]+\.mcap")
 
 
 def file_name(code: str, unix_ns: int) -> str:
@@ -333,11 +336,14 @@ class BlackBox:
         return buf.getvalue()
 
     def _retain(self) -> None:
+        """Delete the folder's oldest black boxes beyond ``keep_files``, by the time in
+        their names; a file not named like one is not ours and stays."""
         try:
             files = sorted(
-                (q.stat().st_mtime_ns, q.name, q)
+                (m.group(1), q.name, q)
                 for q in self.folder.iterdir()
-                if q.name.startswith(_PREFIX) and q.suffix == ".mcap"
+                for m in (_NAME.fullmatch(q.name),)
+                if m is not None
             )
         except OSError:
             return

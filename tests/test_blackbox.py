@@ -14,6 +14,7 @@ a write that hits ENOSPC (/dev/full), the replica keeping the file's path.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -416,6 +417,25 @@ def test_the_oldest_black_boxes_beyond_keep_files_are_deleted(tmp_path: Path) ->
         assert box.close(30.0)
     kept = sorted(p.name for p in tmp_path.glob("*.mcap"))
     assert kept == sorted(Path(f["data"]["blackbox"]).name for f in faults[2:])
+
+
+def test_retention_goes_by_the_time_in_the_names_not_the_mtimes(tmp_path: Path) -> None:
+    """Three earlier black boxes whose mtimes run against their names' times (a copied
+    folder, a clock stepped back): the oldest by name go, and the file just written, the
+    oldest by mtime, stays; a file not named like a black box is left alone."""
+    earlier = [file_name("estop", START_NS - s * 1_000_000_000) for s in (30, 20, 10)]
+    now_s = os.stat(tmp_path).st_mtime
+    for i, name in enumerate(earlier):  # the oldest name the newest mtime
+        (tmp_path / name).write_bytes(b"")
+        os.utime(tmp_path / name, (now_s + 3600 - i, now_s + 3600 - i))
+    (tmp_path / "blackbox-notes.mcap").write_bytes(b"")
+    box = _box(tmp_path, keep_files=2)
+    f = _fault(100, "estop")
+    Pump(box).run(np.arange(0, 200), [f])
+    assert box.close(30.0)
+    kept = sorted(p.name for p in tmp_path.glob("*.mcap"))
+    new = Path(f["data"]["blackbox"]).name
+    assert kept == sorted([earlier[-1], new, "blackbox-notes.mcap"]), kept
 
 
 def test_the_replica_keeps_the_file_through_repeats_and_the_clearing() -> None:
