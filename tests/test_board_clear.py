@@ -14,8 +14,6 @@ and supervisor against the emulator in a thread (CAN and serial), tick by tick.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -39,13 +37,12 @@ from gripd.recording import read_recording
 from gripd.supervisor import Mode
 from tests.api_helpers import wait_until
 from tests.wire_helpers import (
-    TEST_OVERRIDES,
-    EmulatorPeer,
+    BOARD_PAIRS,
     SteppedRig,
     can_pair,
     load_cfg,
     rig_over_a_pty,
-    serial_pair,
+    stepped_rig,
 )
 
 RIG = "boards"
@@ -130,17 +127,6 @@ def test_a_fault_the_boards_do_not_clear_is_still_refused(tmp_path: Path) -> Non
 
 # --------------------------------------------------------------------------- in-process
 
-PAIRS = [can_pair, serial_pair]
-
-
-@contextmanager
-def stepped(pair: Any, *overrides: str) -> Iterator[SteppedRig]:
-    with pair(*TEST_OVERRIDES, *overrides) as (driver, peer):
-        assert isinstance(driver, BoardDriver) and isinstance(peer, EmulatorPeer)
-        rig = SteppedRig(driver, peer)
-        rig.until(lambda: rig.sup.mode is Mode.INACTIVE)
-        yield rig
-
 
 def faulted_by_a_rejected_release(rig: SteppedRig) -> int:
     """Active, a release beyond the finger board's range: the tick it faults on."""
@@ -155,9 +141,9 @@ def faulted_by_a_rejected_release(rig: SteppedRig) -> int:
     return rig.k - 1
 
 
-@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+@pytest.mark.parametrize("pair", BOARD_PAIRS, ids=["can", "serial"])
 def test_reset_clears_the_latch_with_estop_and_rearms_the_tick_after(pair: Any) -> None:
-    with stepped(pair, f"emulator.faults.finger_range_v={NARROW}") as rig:
+    with stepped_rig(pair, f"emulator.faults.finger_range_v={NARROW}") as rig:
         emu, sup = rig.emu, rig.sup
         faulted_by_a_rejected_release(rig)
         rig.tick(5)
@@ -184,13 +170,13 @@ def test_reset_clears_the_latch_with_estop_and_rearms_the_tick_after(pair: Any) 
         assert h["board_clears"] == 1 and h["clear_waiting"] == []
 
 
-@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+@pytest.mark.parametrize("pair", BOARD_PAIRS, ids=["can", "serial"])
 def test_a_status_received_before_the_clear_went_out_is_no_answer(pair: Any) -> None:
     """After the reset asked for the clear and before its SYNC, a status showing no
     fault arrives (one the board sent earlier): BOARD_FAULT holds.  The boards' AMP_FAULT
     does not clear, so no status answers the clear (no change of FAULTS, the status
     period is 10 s here) and the reset is refused 0.5 s later."""
-    with stepped(
+    with stepped_rig(
         pair,
         "emulator.faults.board_fault=amp_fault",
         "emulator.faults.board_fault_board=finger",
@@ -216,12 +202,12 @@ def test_a_status_received_before_the_clear_went_out_is_no_answer(pair: Any) -> 
         assert driver.health()["clear_waiting"] == ["finger"]
 
 
-@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+@pytest.mark.parametrize("pair", BOARD_PAIRS, ids=["can", "serial"])
 def test_overtemp_is_cleared_by_a_reset_once_cool(pair: Any) -> None:
     """OVERTEMP from 0.1 s for 0.05 s (plant time), latched: a reset while hot is refused
     0.5 s later (the clear changes nothing, so no status answers it); by then it is cool,
     and the next reset's clear clears it: inactive on the tick after."""
-    with stepped(
+    with stepped_rig(
         pair,
         "emulator.faults.board_fault=overtemp",
         "emulator.faults.board_fault_at_s=0.1",
@@ -246,9 +232,9 @@ def test_overtemp_is_cleared_by_a_reset_once_cool(pair: Any) -> None:
         assert not emu.arm.faults & BoardFault.OVERTEMP and sup.faults.active == []
 
 
-@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+@pytest.mark.parametrize("pair", BOARD_PAIRS, ids=["can", "serial"])
 def test_a_new_fault_while_the_clear_is_checked_is_not_cleared(pair: Any) -> None:
-    with stepped(pair, f"emulator.faults.finger_range_v={NARROW}") as rig:
+    with stepped_rig(pair, f"emulator.faults.finger_range_v={NARROW}") as rig:
         faulted_by_a_rejected_release(rig)
         rig.send("reset")
         rig.send("estop")  # on the same tick, after the reset
@@ -265,7 +251,7 @@ def test_a_fault_whose_cause_goes_while_the_reset_waits_is_cleared() -> None:
     """AMP_FAULT from 0.1 s to 0.3 s of plant time: the reset's CLEAR_FAULTS does not
     clear it, but once its cause is gone the board says so at once (its FAULTS changed),
     within the reset's 0.5 s: the reset succeeds then."""
-    with stepped(
+    with stepped_rig(
         can_pair,
         "emulator.faults.board_fault=amp_fault",
         "emulator.faults.board_fault_at_s=0.1",

@@ -12,8 +12,6 @@ gripd's driver and supervisor against the emulator in a thread (CAN and serial).
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +19,6 @@ import numpy as np
 import pytest
 
 from gripd.api.client import Client
-from gripd.drivers.boards import BoardDriver
 from gripd.drivers.sim import SimDriver
 from gripd.faults import CODES
 from gripd.recording import read_recording
@@ -30,13 +27,11 @@ from gripd.simulate import supervise
 from gripd.supervisor import Mode
 from tests.api_helpers import wait_until
 from tests.wire_helpers import (
-    TEST_OVERRIDES,
-    EmulatorPeer,
+    BOARD_PAIRS,
     SteppedRig,
-    can_pair,
     load_cfg,
     rig_over_a_pty,
-    serial_pair,
+    stepped_rig,
 )
 
 RIG = "homing"
@@ -92,28 +87,17 @@ def test_not_homed_is_a_warning_until_the_arm_crosses_the_index(tmp_path: Path) 
 
 # --------------------------------------------------------------------------- in-process
 
-PAIRS = [can_pair, serial_pair]
-
-
-@contextmanager
-def stepped(pair: Any, *overrides: str) -> Iterator[SteppedRig]:
-    with pair(*TEST_OVERRIDES, *overrides) as (driver, peer):
-        assert isinstance(driver, BoardDriver) and isinstance(peer, EmulatorPeer)
-        rig = SteppedRig(driver, peer)
-        rig.until(lambda: rig.sup.mode is Mode.INACTIVE)
-        yield rig
-
 
 def flags_homed(rig: SteppedRig) -> np.ndarray:
     rows, _, _ = rig.ring.read_since(0)
     return np.asarray((rows["flags"] & _HOMED) != 0)
 
 
-@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+@pytest.mark.parametrize("pair", BOARD_PAIRS, ids=["can", "serial"])
 def test_the_warning_is_raised_on_the_first_reading_and_cleared_on_the_index_tick(
     pair: Any,
 ) -> None:
-    with stepped(pair, "emulator.index_rad=0.01") as rig:
+    with stepped_rig(pair, "emulator.index_rad=0.01") as rig:
         sup = rig.sup
         assert sup.faults.warnings == ["not_homed"] and sup.mode is Mode.INACTIVE
         assert not sup.last_meas.arm_homed and not flags_homed(rig).any()
@@ -130,9 +114,9 @@ def test_the_warning_is_raised_on_the_first_reading_and_cleared_on_the_index_tic
         assert [r["ok"] for r in rig.replies] == [True, True]
 
 
-@pytest.mark.parametrize("pair", PAIRS, ids=["can", "serial"])
+@pytest.mark.parametrize("pair", BOARD_PAIRS, ids=["can", "serial"])
 def test_at_the_index_from_power_up_no_warning(pair: Any) -> None:
-    with stepped(pair, "emulator.index_rad=0.0") as rig:
+    with stepped_rig(pair, "emulator.index_rad=0.0") as rig:
         rig.tick(3)
         assert rig.sup.faults.warnings == [] and homing_events(rig.events) == []
         assert flags_homed(rig).all()

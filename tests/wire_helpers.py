@@ -544,6 +544,21 @@ def served_emulator(
             host.close()
 
 
+#: gripd's board driver against the emulator: over python-can's virtual bus, over a pty
+BOARD_PAIRS = [can_pair, serial_pair]
+
+
+@contextmanager
+def stepped_rig(pair: Any, *overrides: str) -> Iterator[SteppedRig]:
+    """A :class:`SteppedRig` on ``pair`` (one of BOARD_PAIRS) with TEST_OVERRIDES and
+    ``overrides``, ticked until the sensors are verified (INACTIVE)."""
+    with pair(*TEST_OVERRIDES, *overrides) as (driver, peer):
+        assert isinstance(driver, BoardDriver) and isinstance(peer, EmulatorPeer)
+        rig = SteppedRig(driver, peer)
+        rig.until(lambda: rig.sup.mode is Mode.INACTIVE)
+        yield rig
+
+
 def by_id(frames: list[can.Message], arbitration_id: int) -> list[can.Message]:
     return [m for m in frames if m.arbitration_id == arbitration_id and not m.is_error_frame]
 
