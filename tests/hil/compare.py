@@ -10,8 +10,9 @@ when it has written a file (:data:`WALL_EVENTS`: when that is, and the file's na
 wall-clock).  Scenarios whose end is a
 wall-clock moment by design (``kill_*``: a process is killed when a frame shows on
 the bus) are left out, and those where an outside client's command arrives when it
-arrives (:data:`CLIENT_MOMENTS`: ``bus_fault``'s `gripctl reset`) are compared up to
-the first of the two runs' moments.  Prints one line per scenario; exit 1 on any
+arrives (``bus_fault``'s `gripctl reset`: the scenario's ``client_moment``, which its
+folder's ``client_moment.txt`` names) are compared up to the first of the two runs'
+moments.  Prints one line per scenario; exit 1 on any
 difference.
 """
 
@@ -27,6 +28,7 @@ import numpy as np
 from gripd import blackbox
 from gripd.recording import Recording, read_recording
 from gripd.ring import FIELD_NAMES
+from tests.hil.lanes import CLIENT_MOMENT
 
 #: the columns that are wall-clock measurements, not plant or control values
 WALL_COLUMNS = ("wake_latency_s", "compute_s")
@@ -34,9 +36,6 @@ COMPARED = tuple(name for name in FIELD_NAMES if name not in WALL_COLUMNS)
 #: events whose tick and detail are wall-clock: the black box's file, written by the I/O
 #: side after the episode and announced through the control thread's next tick
 WALL_EVENTS = frozenset({blackbox.WRITTEN, blackbox.FAILED})
-#: scenarios where a client's command arrives at a wall-clock moment, and the event that
-#: marks its tick: the runs are the same tick by tick before it
-CLIENT_MOMENTS = {"bus_fault": "link_reopened"}
 
 
 def until(r: Recording, t_s: float) -> Recording:
@@ -89,6 +88,15 @@ def _events(r: Recording) -> list[tuple[object, ...]]:
     ]
 
 
+def client_moment(run_dir: Path) -> str | None:
+    """The event that marks the tick of the run's client command (lanes.CLIENT_MOMENT),
+    None when no client commanded it."""
+    try:
+        return (run_dir / CLIENT_MOMENT).read_text(encoding="utf-8").strip()
+    except FileNotFoundError:
+        return None
+
+
 def _recording(run_dir: Path) -> Path | None:
     found = sorted((run_dir / "out").glob("*.mcap"))
     return found[-1] if found else None
@@ -114,10 +122,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         ra, rb = read_recording(pa), read_recording(pb)
         upto = ""
-        if name in CLIENT_MOMENTS:
-            t_s = min(moment(ra, CLIENT_MOMENTS[name]), moment(rb, CLIENT_MOMENTS[name]))
+        client = client_moment(args.a / name)
+        if client is not None:
+            # a client's command arrives at a wall-clock moment: the same tick by tick before it
+            t_s = min(moment(ra, client), moment(rb, client))
             ra, rb = until(ra, t_s), until(rb, t_s)
-            upto = f" up to {CLIENT_MOMENTS[name]} at {t_s:g} s (a client's command)"
+            upto = f" up to {client} at {t_s:g} s (a client's command)"
         diff = differences(ra, rb)
         compared += 1
         if diff:

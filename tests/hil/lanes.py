@@ -35,6 +35,8 @@ PAPER = REPO / "configs" / "paper.yaml"
 CHANNELS = ("vcan0", "vcan1")
 #: a scenario's pair may take this long (real time) before its lane gives up on it
 RUN_TIMEOUT_S = 900.0
+#: in a run's folder: the event that marks its client's command (Scenario.client_moment)
+CLIENT_MOMENT = "client_moment.txt"
 
 #: gripd in every scenario: the stepped clock; no FIFO and no mlockall (nothing to gain
 #: in plant time; a FIFO pair starves the recorder, and locking every page costs seconds
@@ -123,8 +125,10 @@ class Scenario:
     #: gripd on the stepped clock (GRIPD_STEPPED), else on the wall clock (the benchmark)
     stepped: bool = True
     emu_mode: str = "--lockstep"
-    #: gripd serves its Zenoh API (on Run.api_endpoint) for the action's clients
-    api: bool = False
+    #: a client of gripd's Zenoh API (on Run.api_endpoint) commands the rig in the action:
+    #: the event that marks the tick its command took effect, a wall-clock moment (the
+    #: run's CLIENT_MOMENT file says it to tests.hil.compare); None: no API
+    client_moment: str | None = None
 
 
 def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run:
@@ -132,7 +136,7 @@ def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run
     and CPU.  gripd records into the run's ``out`` folder (no --out: the cycle's plot would
     take minutes in the VM, and the metrics come from the recording)."""
     d = out_root / sc.name
-    for old in (d / "gripd.json", d / "emu.json"):
+    for old in (d / "gripd.json", d / "emu.json", d / CLIENT_MOMENT):
         old.unlink(missing_ok=True)
     shutil.rmtree(d / "out", ignore_errors=True)  # recordings, and blackbox/ in it
     channel = CHANNELS[sc.lane]
@@ -156,7 +160,11 @@ def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run
     )
     emu.wait_for_line("gripd emulate: serving", 300.0)
     stepped = GRIPD_STEPPED if sc.stepped else ()
-    endpoint = f"tcp/127.0.0.1:{free_port()}" if sc.api else None
+    endpoint = None
+    if sc.client_moment is not None:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        d.mkdir(parents=True, exist_ok=True)
+        (d / CLIENT_MOMENT).write_text(sc.client_moment + "\n", encoding="utf-8")
     api = (f"api.listen=[{endpoint}]", *API_SETS) if endpoint else ()
     gripd_sets = (*stepped, f"loop.cpu={cpu}", *sc.sets, *api, *sc.gripd_sets)
     argv = [
@@ -176,7 +184,7 @@ def start_run(launcher: Launcher, out_root: Path, sc: Scenario, cpu: int) -> Run
         str(d / "gripd.json"),
         "--no-status",
     ]
-    if not sc.api:
+    if endpoint is None:
         argv.append("--no-api")
     if sc.cycle:
         argv.append("--cycle")

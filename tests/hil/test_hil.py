@@ -32,6 +32,7 @@ from gripd.drivers.protocol import (
     decode_arm_status,
     decode_sync,
 )
+from gripd.handlers import RECOVER_VERIFY_S
 from gripd.recording import Recording
 from gripd.ring import Flags
 from gripd.supervisor import Mode
@@ -64,6 +65,11 @@ KILL_WATCHDOG_S = 5.0
 #: SYNCs without ESTOP the reset scenario waits for after `gripctl reset` answered, before
 #: it stops gripd: ticks of INACTIVE with the reopened link's readings
 AFTER_RESET_SYNCS = 20
+#: SYNCs, each with ESTOP, the refused-reset scenario waits for after the refusal
+AFTER_REFUSAL_SYNCS = 10
+#: a reset that acted (a link reopened, the boards cleared) waits this many ticks for
+#: readings without the cause before it refuses (gripd.handlers.RECOVER_VERIFY_S, 0.5 s)
+RECOVER_VERIFY_TICKS = round(RECOVER_VERIFY_S / PERIOD_S)
 
 
 def cycle_plant_s(end_s: float) -> float:
@@ -123,18 +129,20 @@ def _kill_emulator_when_commanding(run: Run) -> None:
         sniff.close()
 
 
-def _reset_when_faulted(run: Run) -> None:
+def _estop(m: can.Message) -> bool:
+    return bool(decode_sync(m.data)[1] & SyncFlags.ESTOP)
+
+
+def _reset_once_faulted(run: Run, refused: bool) -> None:
     """Once gripd has faulted (its SYNCs carry ESTOP), `gripctl reset` in a process of its
-    own over gripd's Zenoh API; once it answered, AFTER_RESET_SYNCS more SYNCs without
-    ESTOP, then gripd and the emulator are stopped (SIGTERM)."""
+    own over gripd's Zenoh API.  Accepted (exit 0, its reply in the notes): then
+    AFTER_RESET_SYNCS more SYNCs without ESTOP.  ``refused`` (exit 1, the refusal in the
+    notes): AFTER_REFUSAL_SYNCS more SYNCs, each still with ESTOP (the boards held off).
+    Then gripd and the emulator are stopped (SIGTERM)."""
     assert run.gripd is not None and run.api_endpoint is not None
     sniff = Sniffer(run.channel)
-
-    def estop(m: can.Message) -> bool:
-        return bool(decode_sync(m.data)[1] & SyncFlags.ESTOP)
-
     try:
-        assert sniff.wait(SYNC_ID, estop, 600.0), "gripd never faulted"
+        assert sniff.wait(SYNC_ID, _estop, 600.0), "gripd never faulted"
         ctl = run.launcher.start(
             f"{run.name}/gripctl",
             ["--connect", run.api_endpoint, "--timeout", "120", "--json", "reset"],
@@ -142,16 +150,30 @@ def _reset_when_faulted(run: Run) -> None:
             program="gripctl",
         )
         ctl.process.join(RUN_TIMEOUT_S)
-        assert ctl.process.exitcode == 0, (ctl.process.exitcode, ctl.tail())
-        out = [line for line in ctl.text().splitlines() if line.startswith("{")]
-        run.notes["reset_reply"] = json.loads(out[-1])
-        for _ in range(AFTER_RESET_SYNCS):
-            assert sniff.wait(SYNC_ID, lambda m: not estop(m), 120.0, new=True), "no SYNC"
+        assert ctl.process.exitcode == (1 if refused else 0), (ctl.process.exitcode, ctl.tail())
+        if refused:
+            run.notes["refusal"] = ctl.text().strip().splitlines()[-1]
+            for _ in range(AFTER_REFUSAL_SYNCS):
+                m = sniff.wait(SYNC_ID, lambda m: True, 120.0, new=True)
+                assert m is not None and _estop(m), "no SYNC, or one without ESTOP"
+        else:
+            out = [line for line in ctl.text().splitlines() if line.startswith("{")]
+            run.notes["reset_reply"] = json.loads(out[-1])
+            for _ in range(AFTER_RESET_SYNCS):
+                assert sniff.wait(SYNC_ID, lambda m: not _estop(m), 120.0, new=True), "no SYNC"
         assert run.gripd.stop(120.0) == 0, run.gripd.tail()
         assert run.emu.stop() == 0, run.emu.tail()
     finally:
         sniff.close()
     (run.dir / "notes.json").write_text(json.dumps(run.notes), encoding="utf-8")
+
+
+def _reset_when_faulted(run: Run) -> None:
+    _reset_once_faulted(run, refused=False)
+
+
+def _reset_refused_when_faulted(run: Run) -> None:
+    _reset_once_faulted(run, refused=True)
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -208,7 +230,18 @@ SCENARIOS: tuple[Scenario, ...] = (
         gripd_sets=("driver.bus_off_policy=fault",),
         emu_args=("--bus-off-at", f"{DRIVING_S}", "--bus-off-duration", "0"),
         action=_reset_when_faulted,
-        api=True,
+        client_moment="link_reopened",
+    ),
+    # a board's fault that stays (AMP_FAULT for good) while driving: `gripctl reset` sends
+    # CLEAR_FAULTS, the boards still show it, and 0.5 s of plant time later it is refused
+    Scenario(
+        "board_fault_stays",
+        0,
+        60.0,
+        sets=SHORT_CYCLE,
+        emu_args=("--board-fault", "amp_fault", "--board-fault-at", f"{DRIVING_S}"),
+        action=_reset_refused_when_faulted,
+        client_moment="clear_faults_sent",
     ),
     Scenario(
         "bus_off_silent",
@@ -446,6 +479,47 @@ def test_bus_off_with_the_fault_policy_latches_until_gripctl_reset_reopens_the_l
     assert e["syncs"]["resyncs"] == 0 and e["syncs"]["gaps"] == 0, e["syncs"]
     trips = [t for t in e["watchdog_trips"] if t["plant_t_s"] < rows["t_s"][-1]]
     assert trips == [], trips  # (the backstop may fire once gripd is gone)
+
+
+def test_a_board_fault_that_stays_is_refused_by_reset_and_the_rig_stays_faulted(
+    lanes: Lanes,
+) -> None:
+    """The arm board's AMP_FAULT from DRIVING_TICK on, for good: board_fault on that
+    tick, zero commanded.  `gripctl reset` comes on tick r (whenever the client's query
+    came: host speed), sends CLEAR_FAULTS (its `clear_faults_sent` event, on r); the
+    boards keep showing the fault, so RECOVER_VERIFY_TICKS later the reset is refused
+    with cause_present naming it; the rig stays in FAULT with zero commanded to the end,
+    every SYNC after the refusal with ESTOP.  What follows r is counted from it."""
+    run = lanes.result("board_fault_stays")
+    g, e = run.gripd_stats(), run.emu_stats()
+    stepped_cleanly(g)
+    rec = run.recording()
+    rows = ticks_of(rec)
+    f = first_fault(rows)
+    assert rows["tick"][f] == DRIVING_TICK and rows["arm_voltage_v"][f - 1] > DRIVING_V
+    (asked,) = [ev for ev in rec.events if ev["name"] == "clear_faults_sent"]
+    r = round(asked["t_s"] / PERIOD_S)
+    refusal = run.notes["refusal"]
+    figures = {"fault": f, "reset": r, "last": int(rows["tick"][-1]), "refusal": refusal}
+    (run.dir / "reset_ticks.json").write_text(json.dumps(figures))
+    print(f"board_fault_stays: {figures}")
+    assert "arm: amp_fault" in asked["detail"], asked
+    assert refusal.startswith("gripctl: refused: reset refused: cause_present: "), refusal
+    assert "the boards were sent CLEAR_FAULTS, but 0.5 s later: board_fault (arm: amp_fault" in (
+        refusal
+    )
+    assert f < r and rows["tick"][-1] >= r + RECOVER_VERIFY_TICKS, figures
+    mode, flags = rows["mode"], rows["flags"]
+    assert np.all(mode[f:] == int(Mode.FAULT)) and np.all(flags[f:] & _FAULT)
+    assert np.all(rows["arm_voltage_v"][f:] == 0.0) and np.all(rows["finger_voltage_v"][f:] == 0.0)
+    # the boards answered all along: every reading fresh, the fault in each of them
+    assert np.all((flags[f:] & _BOTH_FRESH) == _BOTH_FRESH)
+    assert np.all(rows["sensor_status"][f:] & int(SensorStatus.BOARD_FAULT))
+    assert [(x["code"], x["active"]) for x in g["faults"]["faults"]] == [("board_fault", True)]
+    assert g["driver"]["board_clears"] == 1 and g["driver"]["recoveries"] == 0, g["driver"]
+    arm = e["boards"]["arm"]
+    assert "amp_fault" in arm["faults"], arm
+    assert e["applied"] == {"arm_v": 0.0, "finger_v": 0.0}
 
 
 def test_a_silent_bus_off_with_the_recover_policy_is_a_bus_error_while_it_lasts(
