@@ -125,6 +125,46 @@ def test_a_fault_the_boards_do_not_clear_is_still_refused(tmp_path: Path) -> Non
     assert "amp_fault" in arm["faults"], arm
 
 
+#: test_overtemp_refused_while_hot_cleared_once_cool: the arm board hot from 0.1 s for
+#: this long (plant time, which the stepped loop's 2 ms floor keeps from running ahead
+#: of the wall clock): the client's first reset, sent as soon as it sees the fault, must
+#: come within it (a harness bound, like api_helpers.REPLY_TIMEOUT_S)
+HOT_S = 2.0
+
+
+def test_overtemp_refused_while_hot_cleared_once_cool(tmp_path: Path) -> None:
+    """OVERTEMP latched on the arm board from 0.1 s for HOT_S (plant time): a reset while
+    hot sends CLEAR_FAULTS, the board stays hot, and 0.5 s later the reset is refused
+    naming it; once cool (the status's t_s past it), the next reset's clear clears the
+    latch: inactive, and activate drives the boards again."""
+    cool_s = 0.1 + HOT_S
+    with rig_over_a_pty(
+        tmp_path,
+        RIG,
+        *("--board-fault", "overtemp", "--board-fault-at", "0.1"),
+        *("--board-fault-duration", f"{HOT_S:g}"),
+    ) as (d, c, stats):
+        st = wait_until(lambda: mode_is(c, "fault"), "the board's over-temperature")
+        assert st["faults"] == ["board_fault"], st
+        hot = c.call(RIG, "reset")
+        print(f"while hot: {hot}")
+        assert hot["error"]["code"] == "cause_present", f"the reset came once cool? {hot}"
+        assert "board_fault (arm: overtemp" in hot["error"]["message"], hot
+        assert c.call(RIG, "status")["mode"] == "fault"
+        wait_until(lambda: c.call(RIG, "status")["t_s"] > cool_s, "the board cooled")
+        cool = c.call(RIG, "reset")
+        print(f"once cool: {cool}")
+        assert cool["ok"] and cool["boards"] == "cleared" and cool["mode"] == "inactive", cool
+        assert c.call(RIG, "activate")["mode"] == "active"
+        assert c.call(RIG, "deactivate")["mode"] == "inactive"
+    events = read_recording(d.out / "recording.mcap").events
+    asked = [ev["t_s"] for ev in events if ev["name"] == "clear_faults_sent"]
+    assert len(asked) == 2 and asked[0] < cool_s < asked[1], asked
+    assert stats["gripd"]["driver"]["board_clears"] == 2, stats["gripd"]["driver"]
+    arm = stats["emulator"]["boards"]["arm"]
+    assert "overtemp" not in arm["faults"], arm
+
+
 # --------------------------------------------------------------------------- in-process
 
 
