@@ -24,6 +24,7 @@ import contextlib
 import json
 import os
 import pickle
+import select
 import signal
 import subprocess
 import sys
@@ -119,13 +120,10 @@ class _IoHandle:
         """After :meth:`stop`: True when the worker finished within ``timeout_s``."""
         done = True
         if self.proc is not None:
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
+            if not _exited(self.proc, timeout_s):
                 done = False
                 self.proc.terminate()
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    self.proc.wait(1.0)
+                _exited(self.proc, 1.0)
         elif self.thread is not None:
             self.thread.join(timeout_s)
             done = not self.thread.is_alive()
@@ -164,6 +162,30 @@ def _start_io_process(spec: IoSpec) -> subprocess.Popen[bytes]:
     with contextlib.suppress(BrokenPipeError):
         proc.stdin.close()
     return proc
+
+
+def _exited(proc: subprocess.Popen[bytes], timeout_s: float) -> bool:
+    """Wait up to ``timeout_s`` for the child to exit, and reap it: woken the moment it
+    exits (a pidfd), where ``Popen.wait`` with a timeout polls with a back-off of up to
+    50 ms (the stop took 24, 41 or 74 ms, in steps)."""
+    if proc.returncode is not None:
+        return True
+    try:
+        fd = os.pidfd_open(proc.pid)
+    except OSError:  # a kernel before 5.3: the polling wait
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return False
+        return True
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+    finally:
+        os.close(fd)
+    if not ready:
+        return False
+    proc.wait()
+    return True
 
 
 def _renice(pid: int, nice: int) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import select
 import signal
 from pathlib import Path
 
@@ -216,3 +217,27 @@ def test_a_stalled_io_process_is_a_fault_with_outputs_zero_and_exit_1(tmp_path: 
     assert last["mode"] == Mode.SHUTDOWN
     assert last["arm_voltage_v"] == 0.0 and last["finger_voltage_v"] == 0.0
     assert [e["name"] for e in rec.events if e["kind"] == "fault"] == ["io_stalled"]
+
+
+def test_an_io_process_that_does_not_close_is_given_up_after_its_wait(tmp_path: Path) -> None:
+    """SIGTERM while the I/O process is stopped: the control process waits IO_JOIN_S
+    for it, terminates it, and still exits 0 with zero written, saying it was not
+    closed cleanly (stats)."""
+    with gripd_run(tmp_path) as d:
+        d.wait_for("READY=1")
+        io_pid = io_process(d.proc.pid)
+        os.kill(io_pid, signal.SIGSTOP)
+        try:
+            pidfd = os.pidfd_open(d.proc.pid)
+            d.signal(signal.SIGTERM)
+            exited, _, _ = select.select([pidfd], [], [], 60.0)
+            os.close(pidfd)
+            assert exited, "gripd waited for ever for its stopped I/O process"
+        finally:
+            # it holds the daemon's stderr (inherited): finish() reads that to its end
+            os.kill(io_pid, signal.SIGKILL)
+        rc, err, stats = d.finish()
+    assert rc == 0, err
+    assert stats["io_closed_cleanly"] is False
+    assert stats["driver"]["last_arm_voltage_v"] == 0.0
+    assert stats["driver"]["last_finger_voltage_v"] == 0.0
