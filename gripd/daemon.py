@@ -41,7 +41,7 @@ from gripd.drivers import create_driver
 from gripd.drivers.base import Command, Driver
 from gripd.errors import DriverError, OutputError
 from gripd.health import Health
-from gripd.io_worker import IoSpec, IoWorker
+from gripd.io_worker import IoSpec, IoWorker, io_nice
 from gripd.ipc import Channels, EventWriter, Layout, SharedChannels, ShmCommandQueue, Wakeup
 from gripd.loop import ControlLoop, RealtimeReport, realtime_setup
 from gripd.notify import SdNotifier, ticks_between_pings
@@ -225,6 +225,9 @@ class IoStallWatch:
         self.stall_s = stall_s
         self._last = 0
         self._since_s = 0.0
+        #: the longest time seen without progress while rows waited (s): the margin a
+        #: busy host left below ``stall_s`` (``--stats-json``: ``io.longest_stall_s``)
+        self.longest_s = 0.0
 
     def lag(self) -> int | None:
         """Ticks the I/O side has yet to take; None before it has taken any."""
@@ -241,6 +244,7 @@ class IoStallWatch:
             self._since_s = now_s
             return None
         idle_s = now_s - self._since_s
+        self.longest_s = max(self.longest_s, idle_s)
         return idle_s if idle_s >= self.stall_s else None
 
 
@@ -284,6 +288,7 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
     io: _IoHandle | None = None
     loop: ControlLoop | None = None
     sup: Supervisor | None = None
+    watch: IoStallWatch | None = None
     sd = SdNotifier()
     rt = RealtimeReport()
     exit_code = 0
@@ -303,6 +308,7 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
                 "blackbox_dir": str(blackbox) if blackbox else None,
                 "status_line": opts.status_line,
                 "avoid_cpu": cfg.loop.cpu,
+                "nice": io_nice(cfg.loop.cpu),
                 "poll_s": cfg.loop.io_poll_s,
                 "api": opts.api,
             },
@@ -327,7 +333,7 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
         )
         loop = ControlLoop(sup, cfg.loop, cfg.wall_period_s)
         _install_signals(loop, sup)
-        health = _add_hooks(loop, sup, sd, io, opts, cfg)
+        health, watch = _add_hooks(loop, sup, sd, io, opts, cfg)
         rt = realtime_setup(cfg.loop)
         health.realtime(rt)
         max_ticks = None
@@ -355,7 +361,7 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
         # and closes (on the other CPU), off the path from the signal to the exit
         stats = None
         if opts.stats_json is not None and loop is not None and sup is not None:
-            stats = _stats(cfg, loop, sup, driver, rt, reason)
+            stats = _stats(cfg, loop, sup, driver, rt, reason, watch)
         io_ok = io.wait(IO_JOIN_S) if io is not None else True
         timing["closed"] = time.perf_counter()
         if stats is not None:
@@ -401,7 +407,7 @@ def _install_signals(loop: ControlLoop, sup: Supervisor) -> None:
 
 def _add_hooks(
     loop: ControlLoop, sup: Supervisor, sd: SdNotifier, io: _IoHandle, opts: RunOptions, cfg: Config
-) -> Health:
+) -> tuple[Health, IoStallWatch]:
     period = cfg.wall_period_s
     every = ticks_between_pings(sd, period)
     if every:
@@ -456,11 +462,17 @@ def _add_hooks(
                         break
 
         loop.every(1, cycle)
-    return health
+    return health, watch
 
 
 def _stats(
-    cfg: Config, loop: ControlLoop, sup: Supervisor, driver: Driver, rt: RealtimeReport, reason: str
+    cfg: Config,
+    loop: ControlLoop,
+    sup: Supervisor,
+    driver: Driver,
+    rt: RealtimeReport,
+    reason: str,
+    watch: IoStallWatch | None,
 ) -> dict[str, Any]:
     """``--stats-json`` but what the I/O process's exit tells (``io_closed_cleanly``,
     ``shutdown``, ``events_lost``, ``cycle``: :func:`run_daemon` adds them)."""
@@ -473,6 +485,10 @@ def _stats(
         "realtime": rt.as_dict(),
         "driver": driver.health(),
         "events": sup.events,
+        "io": {
+            "stall_limit_s": cfg.loop.io_stall_s,
+            "longest_stall_s": watch.longest_s if watch is not None else None,
+        },
     }
 
 

@@ -84,6 +84,7 @@ class IoSpec:
     api: bool = False
     #: keep off the control thread's CPU (loop.cpu), and yield to it under SCHED_OTHER
     avoid_cpu: int | None = None
+    #: added to the control process's nice (:func:`io_nice`)
     nice: int = 10
     #: how often the rings are looked at when nothing pokes the worker (loop.io_poll_s)
     poll_s: float = 0.01
@@ -665,6 +666,19 @@ def _finite(v: Any) -> Any:
     if isinstance(v, list):
         return [_finite(x) for x in v]
     return v
+
+
+def io_nice(loop_cpu: int | None) -> int:
+    """How much nicer than the control process the I/O process runs.
+
+    10 where the two can share a CPU (no ``loop.cpu``): under SCHED_OTHER the control
+    thread then wins the CPU from the pump and the API.  0 where the control thread has
+    a CPU of its own, which the I/O process keeps off: yielding there protects nothing,
+    and at nice 10 any other program at nice 0 took the I/O process's CPU (the API soak
+    on a busy host: the pump runnable and waiting for 3 s, io_stalled; the Zenoh session
+    silent past its lease, its clients' queries in flight lost).
+    """
+    return 10 if loop_cpu is None else 0
 
 
 def _stay_out_of_the_way(spec: IoSpec) -> None:

@@ -190,6 +190,16 @@ def io_process(pid: int) -> int:
     raise AssertionError("gripd has no I/O process")
 
 
+def nices(pid: int) -> list[int]:
+    """The nice of each thread of process ``pid`` (Linux keeps one per thread)."""
+    # field 19 of /proc/<pid>/task/<tid>/stat, counted after the ")" that ends the name
+    out = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        out.append(int(stat.rpartition(")")[2].split()[16]))
+    return out
+
+
 def memory(pid: int) -> dict[str, int]:
     """A process's memory from /proc: ``rss``, ``locked`` (VmLck), ``shmem`` (RssShmem), kB."""
     names = {"VmRSS": "rss", "VmLck": "locked", "RssShmem": "shmem"}

@@ -13,7 +13,7 @@ import pytest
 from gripd.recording import read_recording
 from gripd.ring import Flags
 from gripd.supervisor import Mode
-from tests.daemon_helpers import children, gripd_run, io_process, run_gripd
+from tests.daemon_helpers import children, gripd_run, io_process, nices, run_gripd
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -217,6 +217,9 @@ def test_a_stalled_io_process_is_a_fault_with_outputs_zero_and_exit_1(tmp_path: 
     assert last["mode"] == Mode.SHUTDOWN
     assert last["arm_voltage_v"] == 0.0 and last["finger_voltage_v"] == 0.0
     assert [e["name"] for e in rec.events if e["kind"] == "fault"] == ["io_stalled"]
+    # the stats tell the longest pause the watch saw: here the one it faulted at
+    assert stats["io"]["stall_limit_s"] == 1.0
+    assert stats["io"]["longest_stall_s"] >= 1.0
 
 
 def test_an_io_process_that_does_not_close_is_given_up_after_its_wait(tmp_path: Path) -> None:
@@ -241,3 +244,28 @@ def test_an_io_process_that_does_not_close_is_given_up_after_its_wait(tmp_path: 
     assert stats["io_closed_cleanly"] is False
     assert stats["driver"]["last_arm_voltage_v"] == 0.0
     assert stats["driver"]["last_finger_voltage_v"] == 0.0
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="loop.cpu leaves the I/O no CPU")
+def test_the_io_process_is_niced_only_where_it_can_share_a_cpu_with_the_control_thread(
+    tmp_path: Path,
+) -> None:
+    """Nice 10 beside a control thread that may run on any CPU; with loop.cpu the I/O
+    process keeps off that CPU, and it runs at the control process's own nice, so that
+    other programs on the host do not outrank the pump and the API (tests/bench/api_soak.py:
+    at nice 10 a busy host starved the pump into io_stalled)."""
+    cpu = max(os.sched_getaffinity(0))
+    cheap = ("loop.priority=0", "loop.spin_s=0", "loop.mlock=false")
+    for sets, added in (((), 10), ((f"loop.cpu={cpu}",), 0)):
+        tmp = tmp_path / f"nice{added}"
+        tmp.mkdir()
+        with gripd_run(tmp, *cheap, *sets) as d:
+            d.wait_for("READY=1")
+            while "io_lag=starting" in d.messages[-1][1] or "io_lag=" not in d.messages[-1][1]:
+                d.wait_for("io_lag=")  # the I/O side has taken ticks: it is past its set-up
+            io = io_process(d.proc.pid)
+            assert set(nices(io)) == {min(19, os.nice(0) + added)}, sets
+            assert cpu not in os.sched_getaffinity(io) or not sets
+            d.signal(signal.SIGTERM)
+            rc, err, _ = d.finish()
+        assert rc == 0, err

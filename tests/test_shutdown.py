@@ -21,6 +21,7 @@ import pytest
 
 from gripd.daemon import _renice
 from gripd.loop import RealtimeReport, _lock_memory
+from tests.daemon_helpers import nices
 
 #: a niced process with a second thread (the I/O process's are niced the same way)
 _NICED = """
@@ -30,15 +31,6 @@ threading.Thread(target=sys.stdin.read, daemon=True).start()
 print("ready", flush=True)
 sys.stdin.read()
 """
-
-
-def _nices(pid: int) -> list[int]:
-    # field 19 of /proc/<pid>/task/<tid>/stat, counted after the ")" that ends the name
-    out = []
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
-        out.append(int(stat.rpartition(")")[2].split()[16]))
-    return out
 
 
 @pytest.mark.skipif(
@@ -51,10 +43,10 @@ def test_the_io_process_is_reniced_on_every_thread() -> None:
     )
     try:
         assert child.stdout is not None and child.stdout.readline() == "ready\n"
-        before = _nices(child.pid)
+        before = nices(child.pid)
         assert len(before) >= 2 and set(before) == {os.nice(0) + 10}
         _renice(child.pid, os.nice(0))
-        assert set(_nices(child.pid)) == {os.nice(0)}
+        assert set(nices(child.pid)) == {os.nice(0)}
     finally:
         child.kill()
         child.wait(10)

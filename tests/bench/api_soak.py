@@ -79,8 +79,13 @@ class Tally:
 
     queries: int = 0
     puts: int = 0
-    #: queries whose replies were not the number they must be: (what, expected, got)
-    wrong: list[tuple[str, int, int]] = field(default_factory=list)
+    #: queries whose replies were not the number they must be: (what, expected, got,
+    #: seconds waited, when sent (monotonic s), the codes that came)
+    wrong: list[tuple[str, int, int, float, float, list[str]]] = field(default_factory=list)
+    #: when (monotonic s) a session saw the rig's liveliness token go: its link to the
+    #: daemon closed (nothing from the daemon for its lease, 0.5 s), which ends every
+    #: query in flight on it without a reply, and the next ones until it reconnects
+    rig_lost: list[float] = field(default_factory=list)
     #: error replies whose code the verb does not declare (docs/api.md): (verb, code)
     undeclared: list[tuple[str, str]] = field(default_factory=list)
     codes: Counter[str] = field(default_factory=Counter)
@@ -150,6 +155,14 @@ class Session:
         self.subs: list[Any] = []
         self.estops = seed % 10 == 1 and role == "operator"  # one operator e-stops now and then
         self.last_estop = time.monotonic()
+        self.alive = self.session.liveliness().declare_subscriber(self.keys.alive, self._alive)
+
+    def _alive(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self.lock:
+                self.tally.rig_lost.append(round(time.monotonic(), 1))
 
     # what to send, and how many replies it must get -----------------------------
 
@@ -159,6 +172,7 @@ class Session:
         got = 0
         codes = []
         undeclared = []
+        t_sent = time.monotonic()
         for r in self.session.get(key, payload=payload, timeout=timeout):
             if r.ok is None:
                 codes.append("zenoh_error")
@@ -174,7 +188,8 @@ class Session:
             self.tally.queries += 1
             self.tally.codes.update(f"{what}:{c}" for c in codes)
             if got != expect:
-                self.tally.wrong.append((what, expect, got))
+                waited_s = round(time.monotonic() - t_sent, 2)
+                self.tally.wrong.append((what, expect, got, waited_s, round(t_sent, 1), codes))
             self.tally.undeclared += undeclared
 
     def put(self, key: str, payload: bytes) -> None:
@@ -266,6 +281,7 @@ class Session:
             self.tally.subscriptions += 1
 
     def close(self) -> None:
+        self.alive.undeclare()
         for s in self.subs:
             s.undeclare()
         self.client.close()
@@ -302,10 +318,15 @@ def client_main(
     """One client process: a thread per session; its Tally as JSON on stdout.
 
     At the lowest priority (nice 19): the clients stand for machines elsewhere, and the
-    daemon's I/O process (nice 10, off the control CPU) must not be starved of the
-    one CPU it may use by the load generator itself (it was: after 3 s without progress
-    the control side faults io_stalled and gripd exits 1, which is right for a hung
-    pump but says nothing about the API).
+    daemon's I/O process (off the control CPU) must not be starved of the one CPU it may
+    use by the load generator itself.  In the bench's session (one autogroup: this
+    host's kernel shares the CPU between sessions first, by nice inside one) the
+    clients' threads at nice 19 took that CPU from the I/O process's at nice 10: its pump
+    runnable and waiting 35-38 s of 120, up to 2.2 s at a time, and io_stalled at 3 s;
+    at nice 0 (gripd.io_worker.io_nice, the control thread on a CPU of its own) 10 s,
+    0.8 s at most.  A session of their own at autogroup nice 19 starved the clients
+    instead: they took the daemon's keep-alives too late for its 0.5 s lease and closed
+    their links 131 times in 2 minutes.
     """
     os.nice(19 - os.nice(0))
     tally = Tally()
@@ -339,13 +360,21 @@ def start_daemon(
     ]  # fmt: skip
     for s in (f"rig.name={RIG}", f"api.listen=[{endpoint}]", *loop, *extra):
         cmd += ["--set", s]
-    proc = subprocess.Popen(
-        cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    # into files, not pipes: nobody reads a pipe during the soak, and a daemon whose
+    # pipe filled (64 kB: a line for each black box, one every e-stop) would block in
+    # its next print, which the control side takes for a stalled I/O process
+    with (tmp / "gripd.stdout").open("w") as out, (tmp / "gripd.stderr").open("w") as err:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=err, text=True)
     return proc, endpoint
 
 
-def wait_ready(proc: subprocess.Popen[str], endpoint: str, timeout_s: float = 60.0) -> None:
+def _stderr(tmp: Path) -> str:
+    return (tmp / "gripd.stderr").read_text(errors="replace")[-3000:]
+
+
+def wait_ready(
+    proc: subprocess.Popen[str], endpoint: str, tmp: Path, timeout_s: float = 60.0
+) -> None:
     """Until the rig is inactive (sensors verified) and answers an operator."""
     from gripd.api.client import Client
     from gripd.api.zconfig import ClientOptions, read_password
@@ -360,7 +389,7 @@ def wait_ready(proc: subprocess.Popen[str], endpoint: str, timeout_s: float = 60
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"gripd exited {proc.returncode}: {proc.communicate()[1][-2000:]}")
+            raise RuntimeError(f"gripd exited {proc.wait()}: {_stderr(tmp)}")
         try:
             with Client(opts) as c:
                 if RIG in c.rigs(1.0) and c.call(RIG, "status")["mode"] == "inactive":
@@ -419,16 +448,17 @@ def soak(
     proc, endpoint = start_daemon(tmp, realtime, extra)
     clients: list[subprocess.Popen[str]] = []
     try:
-        wait_ready(proc, endpoint)
+        wait_ready(proc, endpoint, tmp)
         pids = {"control": proc.pid, "io": io_process(proc.pid)}
         curve: list[dict[str, Any]] = []
         t0 = time.monotonic()
 
         def take(label: str) -> None:
             if proc.poll() is not None:
-                _, err = proc.communicate()
-                raise RuntimeError(f"gripd exited {proc.returncode} during the soak: {err[-3000:]}")
-            curve.append({"t_s": time.monotonic() - t0, "phase": label, **sample(pids)})
+                raise RuntimeError(f"gripd exited {proc.wait()} during the soak: {_stderr(tmp)}")
+            point = {"t_s": time.monotonic() - t0, "phase": label, **sample(pids)}
+            point["clients"] = _clients_cpu(clients)
+            curve.append(point)
             if len(curve) % 5 == 1:  # progress, about every 10 s
                 io = curve[-1]["io"]
                 print(
@@ -441,6 +471,7 @@ def soak(
                 )
 
         take("idle")
+        load_start = os.getloadavg()[0]
         roles = ["viewer" if i % 2 == 0 else "operator" for i in range(sessions)]
         for n in range(CLIENT_PROCESSES):
             mine = roles[n::CLIENT_PROCESSES]
@@ -473,9 +504,12 @@ def soak(
                 raise RuntimeError(f"a client process exited {c.returncode}")
             tallies.append(json.loads(out.strip().splitlines()[-1]))
         take("after")
+        load_end = os.getloadavg()[0]
         status = _status(endpoint)
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        proc.wait(60)
+        err = _stderr(tmp)
+        out_bytes = (tmp / "gripd.stdout").stat().st_size
         stats = json.loads((tmp / "stats.json").read_text())
     finally:
         for c in clients:
@@ -492,10 +526,26 @@ def soak(
         "curve": curve,
         "tallies": tallies,
         "api": status.get("api", {}),
+        "load": (load_start, load_end),
         "exit_code": proc.returncode,
         "stderr_tail": err[-2000:],
+        "stdout_bytes": out_bytes,
         "stats": stats,
     }
+
+
+def _clients_cpu(clients: list[subprocess.Popen[str]]) -> dict[str, float]:
+    """The client processes' CPU time and run-queue wait so far, summed (s): the load
+    generator shares this host's CPUs with the daemon, where on a rig it would not."""
+    total = {"cpu_s": 0.0, "wait_s": 0.0}
+    for c in clients:
+        try:
+            t = cpu_and_wait_s(c.pid)
+        except OSError:  # exited (the last sample after the soak)
+            continue
+        total["cpu_s"] += t["cpu_s"]
+        total["wait_s"] += t["wait_s"]
+    return total
 
 
 def _status(endpoint: str) -> dict[str, Any]:
@@ -536,8 +586,13 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         problems.append(f"the I/O process locked {io_locked:.1f} MB")
     if max(ctl_locked) - ctl_locked[0] > CONTROL_GROWTH_MB:
         problems.append(f"the control process locked {max(ctl_locked) - ctl_locked[0]:.1f} MB more")
+    drops = sorted(t_s for t in result["tallies"] for t_s in t["rig_lost"])
+    with_link = [w for w in wrong if _lost_with_link(w, drops)]
     if wrong:
-        problems.append(f"{len(wrong)} of {queries} queries had the wrong replies: {wrong[:5]}")
+        problems.append(
+            f"{len(wrong)} of {queries} queries had the wrong replies ({len(with_link)} of them "
+            f"lost with a session's link, {len(drops)} link drops): {wrong[:5]}"
+        )
     undeclared = sorted({(v, c) for t in result["tallies"] for v, c in t["undeclared"]})
     if undeclared:
         problems.append(f"error codes docs/api.md does not list for the verb: {undeclared}")
@@ -547,6 +602,8 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         "queries": queries,
         "puts": puts,
         "wrong_replies": len(wrong),
+        "lost_with_link": len(with_link),
+        "link_drops": len(drops),
         "undeclared_codes": undeclared,
         "io_rss_mb": {
             "idle": idle,
@@ -562,6 +619,19 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         "control_locked_mb": {"idle": ctl_locked[0], "max": max(ctl_locked)},
         "problems": problems,
     }
+
+
+#: how close (s) to a link drop a query without any reply counts as lost with it: the
+#: client gives up the link a lease (0.5 s) after the daemon went silent, and reconnects
+#: within about a second after (a query sent meanwhile finds no queryable and ends at once)
+LINK_DROP_WINDOW_S = 3.0
+
+
+def _lost_with_link(w: list[Any], drops: list[float]) -> bool:
+    """A query that got nothing, not even Zenoh's timeout, near a session's link drop."""
+    _what, _expect, got, waited_s, t_sent, codes = w
+    lo, hi = t_sent - LINK_DROP_WINDOW_S, t_sent + waited_s + LINK_DROP_WINDOW_S
+    return got == 0 and not codes and any(lo <= d <= hi for d in drops)
 
 
 def plot(result: dict[str, Any], path: Path) -> None:
@@ -651,7 +721,9 @@ def main(argv: list[str] | None = None) -> int:
     io, ctl = verdict["io_rss_mb"], verdict["control_rss_mb"]
     print(
         f"\n{verdict['queries']} queries and {verdict['puts']} puts; queries with the wrong "
-        f"number of replies: {verdict['wrong_replies']}"
+        f"number of replies: {verdict['wrong_replies']}, of them lost with a session's link "
+        f"to the daemon {verdict['lost_with_link']} (links dropped, seen as the rig's "
+        f"liveliness gone: {verdict['link_drops']})"
     )
     print(
         f"I/O process RSS: idle {io['idle']:.1f} MB, max in the first half "
@@ -678,7 +750,26 @@ def main(argv: list[str] | None = None) -> int:
         f"on a CPU, {b['main_wait_s'] - a['main_wait_s']:.1f} s runnable and waiting for one "
         f"(the host's load: a starved pump stops the rig, io_stalled)"
     )
+    busy = [p for p in result["curve"] if p["clients"]["cpu_s"]]
+    if busy:
+        # the last sample with every client still running (they end one by one)
+        first, last = result["curve"][0], max(busy, key=lambda p: p["clients"]["cpu_s"])
+        wall = last["t_s"] - first["t_s"]
+        print(
+            f"CPU time over the soak's {wall:.0f} s: the client processes "
+            f"{last['clients']['cpu_s']:.1f} s (nice 19), the I/O process "
+            f"{last['io']['cpu_s'] - first['io']['cpu_s']:.1f} s (runnable and waiting for a "
+            f"CPU {last['io']['wait_s'] - first['io']['wait_s']:.1f} s, summed over its threads)"
+        )
+    io_stats = result["stats"].get("io", {})
+    print(
+        f"the I/O process's longest pause with ticks waiting: "
+        f"{io_stats.get('longest_stall_s')} s (io_stalled at {io_stats.get('stall_limit_s')} s); "
+        f"the host's load average at the start {result['load'][0]:.1f}, at the end "
+        f"{result['load'][1]:.1f}"
+    )
     print(f"the daemon's API counters: {result['api']}")
+    print(f"the daemon wrote {result['stdout_bytes']} bytes to stdout")
     print(f"figure: {args.png}")
     problems = verdict["problems"]
     print("bounds: " + ("met" if not problems else "NOT met: " + "; ".join(problems)))
