@@ -30,6 +30,7 @@ COMPILED = (
     ("safety.py", "gripd/safety.py"),
     ("supervisor.py", "gripd/supervisor.py"),
     ("sim/rig.py", "sim/rig.py"),
+    ("drivers/base.py", "drivers/base.py"),
     ("drivers/sim.py", "drivers/sim.py"),
 )
 

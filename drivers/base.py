@@ -22,7 +22,9 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from enum import IntFlag
 from types import TracebackType
-from typing import Any
+from typing import Any, ClassVar
+
+from mypy_extensions import mypyc_attr
 
 from gripd.config import Config
 from gripd.drivers.calibration import Calibration
@@ -79,11 +81,13 @@ class Command:
     estop: bool = False
 
 
+# compiled, the board drivers and the tests subclass it in Python
+@mypyc_attr(allow_interpreted_subclasses=True)
 class Driver(ABC):
     """Base of every driver; subclasses implement ``_open``, ``_read``, ``_write``, ``_close``."""
 
     #: the config's driver.kind this class serves
-    kind: str = ""
+    kind: ClassVar[str] = ""
     #: how long before each deadline ``sync`` must run (0: no sync needed)
     sync_lead_s: float = 0.0
 

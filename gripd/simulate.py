@@ -93,23 +93,23 @@ def run_simulation(
     driver = SimDriver(cfg)
     driver.open()
     sup, ring, events = supervise(cfg, driver, n_ticks + VERIFY_TICKS + 8)
-    started = False
-
-    def hook(_tick: int) -> None:
-        nonlocal started
-        if not started and sup.mode is Mode.INACTIVE:
-            started = True
-            start_cycle(sup)
-
     loop = ControlLoop(sup, cfg.loop, period, virtual=True)
-    loop.every(1, hook)
+    total = n_ticks + VERIFY_TICKS
+    done = 0
     if progress is not None:
-        loop.every(250, lambda k: progress(k, n_ticks + VERIFY_TICKS))
+        loop.every(250, lambda k: progress(done + k, total))
+    wall = 0.0
     try:
-        loop.run(max_ticks=n_ticks + VERIFY_TICKS, start_tick=-VERIFY_TICKS)
+        # until the sensors are verified, then the cycle's commands (taken by the next
+        # tick), then the rest: two runs, so no hook looks at the mode after every tick
+        loop.run(max_ticks=total, until=lambda s: s.mode is Mode.INACTIVE, start_tick=-VERIFY_TICKS)
+        done, wall = loop.ticks_run, loop.run_wall_s
+        if sup.mode is Mode.INACTIVE:
+            start_cycle(sup)
+            loop.run(max_ticks=total - done, start_tick=done - VERIFY_TICKS)
+            wall += loop.run_wall_s
     finally:
         driver.close()
-    wall = loop.run_wall_s
     rows, _, _ = ring.read_since(0)
     rig = driver.rig
     summary = grasp_metrics(rows, events, period, cfg.sequence.grasp_torque_nm)

@@ -123,16 +123,35 @@ def _expm_block(a: bytes, b: bytes, n: int, m: int, dt: float) -> tuple[bytes, b
 
 
 class _LinearStep:
-    """x <- Φ x + Γ w for one mode, unrolled into plain floats for speed."""
+    """x <- Φ x + Γ w for one mode, unrolled into plain floats for speed.
 
-    __slots__ = ("gam", "gd", "phi")
+    Up to four states (the stuck motor's mode uses the top-left 2 x 2 of Φ, two rows
+    of Γ); one float attribute per coefficient, so the compiled plant reads them
+    unboxed (a tuple of tuples costs a boxed float per coefficient and tick).
+    """
 
     def __init__(self, phi: np.ndarray, gam: np.ndarray, gd: np.ndarray) -> None:
-        self.phi = tuple(tuple(float(v) for v in row) for row in phi)
-        self.gam = tuple(tuple(float(v) for v in row) for row in gam)
+        p = np.zeros((4, 4))
+        g = np.zeros((4, 3))
+        d = np.zeros(4)
+        n = phi.shape[0]
+        p[:n, :n] = phi
+        g[:n] = gam
         #: the response to the object's surface moved by 1 rad (sim.object.slide_*);
         #: its own map, so the others stay bit for bit what they were without it
-        self.gd = tuple(float(v) for v in gd[:, 0])
+        d[:n] = gd[:, 0]
+        pl: list[list[float]] = p.tolist()
+        gl: list[list[float]] = g.tolist()
+        self.p00, self.p01, self.p02, self.p03 = pl[0]
+        self.p10, self.p11, self.p12, self.p13 = pl[1]
+        self.p20, self.p21, self.p22, self.p23 = pl[2]
+        self.p30, self.p31, self.p32, self.p33 = pl[3]
+        self.g00, self.g01, self.g02 = gl[0]
+        self.g10, self.g11, self.g12 = gl[1]
+        self.g20, self.g21, self.g22 = gl[2]
+        self.g30, self.g31, self.g32 = gl[3]
+        dl: list[float] = d.tolist()
+        self.d0, self.d1, self.d2, self.d3 = dl
 
 
 class SimRig:
@@ -354,29 +373,24 @@ class SimRig:
         u: float,
         sgn: float,
     ) -> tuple[float, float, float, float]:
-        (p0, p1, p2, p3) = step.phi
-        (g0, g1, g2, g3) = step.gam
+        s = step
         x0, x1, x2, x3 = self.motor_rad, self.motor_rad_s, self.tip_rad, self.tip_rad_s
-        y = (
-            p0[0] * x0 + p0[1] * x1 + p0[2] * x2 + p0[3] * x3 + g0[0] * u + g0[1] * sgn + g0[2],
-            p1[0] * x0 + p1[1] * x1 + p1[2] * x2 + p1[3] * x3 + g1[0] * u + g1[1] * sgn + g1[2],
-            p2[0] * x0 + p2[1] * x1 + p2[2] * x2 + p2[3] * x3 + g2[0] * u + g2[1] * sgn + g2[2],
-            p3[0] * x0 + p3[1] * x1 + p3[2] * x2 + p3[3] * x3 + g3[0] * u + g3[1] * sgn + g3[2],
-        )
+        y0 = s.p00 * x0 + s.p01 * x1 + s.p02 * x2 + s.p03 * x3 + s.g00 * u + s.g01 * sgn + s.g02
+        y1 = s.p10 * x0 + s.p11 * x1 + s.p12 * x2 + s.p13 * x3 + s.g10 * u + s.g11 * sgn + s.g12
+        y2 = s.p20 * x0 + s.p21 * x1 + s.p22 * x2 + s.p23 * x3 + s.g20 * u + s.g21 * sgn + s.g22
+        y3 = s.p30 * x0 + s.p31 * x1 + s.p32 * x2 + s.p33 * x3 + s.g30 * u + s.g31 * sgn + s.g32
         d = self._dte
         if d == 0.0:
-            return y
-        gd = step.gd
-        return (y[0] + gd[0] * d, y[1] + gd[1] * d, y[2] + gd[2] * d, y[3] + gd[3] * d)
+            return y0, y1, y2, y3
+        return (y0 + s.d0 * d, y1 + s.d1 * d, y2 + s.d2 * d, y3 + s.d3 * d)
 
     def _apply_stuck(self, step: _LinearStep, tip: float, tip_rate: float) -> tuple[float, float]:
-        (p0, p1) = step.phi
-        (g0, g1) = step.gam
+        s = step
         th = self.motor_rad
         d = self._dte
         return (
-            p0[0] * tip + p0[1] * tip_rate + g0[0] * th + g0[2] + step.gd[0] * d,
-            p1[0] * tip + p1[1] * tip_rate + g1[0] * th + g1[2] + step.gd[1] * d,
+            s.p00 * tip + s.p01 * tip_rate + s.g00 * th + s.g02 + s.d0 * d,
+            s.p10 * tip + s.p11 * tip_rate + s.g10 * th + s.g12 + s.d1 * d,
         )
 
     def _walk_substeps(self, u: float) -> None:
