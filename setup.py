@@ -29,6 +29,7 @@ COMPILED = (
     ("control/sequence.py", "gripd/control/sequence.py"),
     ("safety.py", "gripd/safety.py"),
     ("supervisor.py", "gripd/supervisor.py"),
+    ("ring.py", "gripd/ring.py"),
     ("sim/rig.py", "sim/rig.py"),
     ("drivers/base.py", "drivers/base.py"),
     ("drivers/sim.py", "drivers/sim.py"),

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import ctypes
 import struct
-from collections.abc import Callable
 from enum import IntFlag
+from typing import Final
 
 import numpy as np
 
@@ -49,6 +49,7 @@ TICK_STRUCT = struct.Struct("<" + "".join(code for _, code, _ in TICK_FIELDS))
 TICK_DTYPE = np.dtype([(name, "<" + code) for name, code, _ in TICK_FIELDS])
 assert TICK_DTYPE.itemsize == TICK_STRUCT.size
 ROW_SIZE = TICK_STRUCT.size
+_PACK_ROW: Final = TICK_STRUCT.pack_into
 FIELD_NAMES = tuple(name for name, _, _ in TICK_FIELDS)
 
 HEADER = struct.Struct("<QQQ")
@@ -85,6 +86,9 @@ def ring_bytes(capacity: int) -> int:
 class TickRing:
     """Ring of tick rows over ``buf`` (at least ``ring_bytes(capacity)`` bytes)."""
 
+    #: the views into the buffer ``release`` drops (mypyc: attributes that may be deleted)
+    __deletable__ = ("_count", "_consumed", "_rows")
+
     def __init__(self, buf: memoryview | bytearray, capacity: int, *, init: bool = True) -> None:
         self.buf = memoryview(buf) if not isinstance(buf, memoryview) else buf
         if init:
@@ -102,8 +106,8 @@ class TickRing:
         if init:
             self._consumed.value = 0
         self._rows = np.frombuffer(self.buf, dtype=TICK_DTYPE, count=capacity, offset=HEADER_SIZE)
-        #: append one row (values in TICK_FIELDS order): the producer's hot path
-        self.push: Callable[..., None] = self._pusher(self._count.value)
+        #: rows this producer has written (the shared count, kept here as a native int)
+        self._written = self._count.value
 
     @classmethod
     def in_memory(cls, capacity: int) -> TickRing:
@@ -111,59 +115,54 @@ class TickRing:
 
     # ------------------------------------------------------------------ producer
 
-    def _pusher(self, written: int) -> Callable[..., None]:
-        # a closure with one parameter per column: no *args tuple, no attribute
-        # lookups, ~0.25 µs a row less than a method taking *values (tests/bench/tick_cost)
-        pack = TICK_STRUCT.pack_into
-        buf = self.buf
-        cap = self.capacity
-        shared = self._count
-        n = written
+    def push(
+        self,
+        tick: int,
+        t_s: float,
+        arm_reference_rad: float,
+        arm_position_rad: float,
+        arm_voltage_desired_v: float,
+        arm_voltage_v: float,
+        torque_reference_nm: float,
+        torque_nm: float,
+        finger_voltage_desired_v: float,
+        finger_voltage_v: float,
+        wake_latency_s: float,
+        compute_s: float,
+        sensor_status: int,
+        flags: int,
+        mode: int,
+        step: int,
+    ) -> None:
+        """Append one row (values in TICK_FIELDS order): the producer's hot path.
 
-        def push(
-            tick: int,
-            t_s: float,
-            arm_reference_rad: float,
-            arm_position_rad: float,
-            arm_voltage_desired_v: float,
-            arm_voltage_v: float,
-            torque_reference_nm: float,
-            torque_nm: float,
-            finger_voltage_desired_v: float,
-            finger_voltage_v: float,
-            wake_latency_s: float,
-            compute_s: float,
-            sensor_status: int,
-            flags: int,
-            mode: int,
-            step: int,
-        ) -> None:
-            nonlocal n
-            pack(
-                buf,
-                HEADER_SIZE + (n % cap) * ROW_SIZE,
-                tick,
-                t_s,
-                arm_reference_rad,
-                arm_position_rad,
-                arm_voltage_desired_v,
-                arm_voltage_v,
-                torque_reference_nm,
-                torque_nm,
-                finger_voltage_desired_v,
-                finger_voltage_v,
-                wake_latency_s,
-                compute_s,
-                sensor_status,
-                flags,
-                mode,
-                step,
-            )
-            n += 1
-            shared.value = n
-
-        assert push.__code__.co_varnames[: len(FIELD_NAMES)] == FIELD_NAMES
-        return push
+        A method of the compiled ring: the compiled supervisor calls it with its floats
+        unboxed, and only ``pack_into`` boxes them (once).
+        """
+        n = self._written
+        _PACK_ROW(
+            self.buf,
+            HEADER_SIZE + (n % self.capacity) * ROW_SIZE,
+            tick,
+            t_s,
+            arm_reference_rad,
+            arm_position_rad,
+            arm_voltage_desired_v,
+            arm_voltage_v,
+            torque_reference_nm,
+            torque_nm,
+            finger_voltage_desired_v,
+            finger_voltage_v,
+            wake_latency_s,
+            compute_s,
+            sensor_status,
+            flags,
+            mode,
+            step,
+        )
+        n += 1
+        self._written = n
+        self._count.value = n
 
     # ------------------------------------------------------------------ consumer
 
@@ -179,7 +178,7 @@ class TickRing:
 
     def release(self) -> None:
         """Drop the views into the buffer (so shared memory can be unmapped)."""
-        del self._count, self._consumed, self._rows, self.push
+        del self._count, self._consumed, self._rows
         self.buf.release()
 
     def read_since(self, since: int) -> tuple[np.ndarray, int, int]:

@@ -275,7 +275,7 @@ class Supervisor:
         ring = self.ring
         if ring is not None:
             self._record(
-                ring.push,
+                ring,
                 tick_index,
                 t,
                 m,
@@ -398,7 +398,7 @@ class Supervisor:
 
     def _record(
         self,
-        push: Callable[..., None],
+        ring: TickRing,
         tick_index: int,
         t: float,
         m: Measurement,
@@ -428,7 +428,7 @@ class Supervisor:
                 flags |= _F_IP
             if seq.fp:
                 flags |= _F_FP
-        push(
+        ring.push(
             tick_index,
             t,
             core.arm_ref.value,
