@@ -768,6 +768,14 @@ def main(argv: list[str] | None = None) -> int:
         f"the host's load average at the start {result['load'][0]:.1f}, at the end "
         f"{result['load'][1]:.1f}"
     )
+    raised = {
+        r["code"]: r["count"]
+        for r in [
+            *result["stats"]["faults"]["faults"],
+            *result["stats"]["faults"]["warning_records"],
+        ]
+    }
+    print(f"faults and warnings the daemon raised (count): {raised}")
     print(f"the daemon's API counters: {result['api']}")
     print(f"the daemon wrote {result['stdout_bytes']} bytes to stdout")
     print(f"figure: {args.png}")
@@ -780,6 +788,9 @@ def main(argv: list[str] | None = None) -> int:
             "loop": {"gripd": lp, "cyclictest": c, "p99_ratio": ratio},
             "codes": dict(codes),
             "api": result["api"],
+            "faults": result["stats"].get("faults", {}),
+            "io": result["stats"].get("io", {}),
+            "load": result["load"],
             "curve": result["curve"],
             "png": str(args.png),
         },
