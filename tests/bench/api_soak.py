@@ -27,7 +27,12 @@ The daemon's two processes are sampled every ``--every`` seconds (VmRSS, VmLck,
 RssShmem from /proc; the CPU time of the I/O process's pump thread and how long it
 was runnable but waiting for a CPU, which tells a starved pump on a busy host), drawn
 as a figure (``--png``) and checked against the bounds below; the loop's figures come
-from the daemon's ``--stats-json`` at the end, next to cyclictest's.
+from the daemon's ``--stats-json`` at the end, next to cyclictest's, with the faults it
+raised and the stall watch's longest pause (``io.longest_stall_s``).  Each session also
+watches the rig's liveliness: a query that got nothing near a moment its link closed
+(the daemon's 0.5 s lease: either side went that long without a CPU) is counted as lost
+with the link, apart from the rest.  The clients run on the I/O process's CPU (on a rig
+they are other machines): their CPU time and the host's load are printed with the rest.
 tests/test_api_soak.py runs a short version (memory and replies only).
 """
 
