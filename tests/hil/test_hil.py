@@ -396,6 +396,17 @@ def test_paper_cycle_over_vcan_meets_the_simulate_metrics(lanes: Lanes) -> None:
     # gripd closes its recording and before the lane stops the emulator)
     assert [t for t in e["watchdog_trips"] if t["plant_t_s"] < rows["t_s"][-1]] == []
     assert g["faults"]["faults"] == []
+    # the encoder's index (emulator.index_rad, on the move): not_homed from the first
+    # reading until the tick the emulator saw it, the rows HOMED from then on
+    homed_at = e["encoder"]["homed_at_tick"]
+    homing = [
+        (ev["kind"], round(ev["t_s"] / PERIOD_S))
+        for ev in run.recording().events
+        if ev["name"] == "not_homed"
+    ]
+    assert homing == [("warning", 0), ("warning_cleared", homed_at)], (homing, homed_at)
+    homed = (rows["flags"] & int(Flags.HOMED)) != 0
+    assert not homed[:homed_at].any() and homed[homed_at:].all()
 
 
 def test_one_percent_frame_loss_no_fault_and_the_metrics_hold(lanes: Lanes) -> None:
