@@ -19,6 +19,7 @@ import collections
 import math
 import time
 from dataclasses import dataclass, fields
+from typing import Final
 
 import numpy as np
 from mypy_extensions import mypyc_attr
@@ -80,7 +81,7 @@ class FaultKnobs:
         return cls(**{fl.name: getattr(f, fl.name) for fl in fields(cls) if fl.name != "idle"})
 
 
-_SATURATED = int(SensorStatus.BRIDGE_SATURATED)
+_SATURATED: Final = int(SensorStatus.BRIDGE_SATURATED)
 
 
 def _after(t_s: float, at: float | None) -> bool:

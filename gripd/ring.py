@@ -48,12 +48,12 @@ TICK_FIELDS: tuple[tuple[str, str, str], ...] = (
 TICK_STRUCT = struct.Struct("<" + "".join(code for _, code, _ in TICK_FIELDS))
 TICK_DTYPE = np.dtype([(name, "<" + code) for name, code, _ in TICK_FIELDS])
 assert TICK_DTYPE.itemsize == TICK_STRUCT.size
-ROW_SIZE = TICK_STRUCT.size
+ROW_SIZE: Final = TICK_STRUCT.size
 _PACK_ROW: Final = TICK_STRUCT.pack_into
 FIELD_NAMES = tuple(name for name, _, _ in TICK_FIELDS)
 
 HEADER = struct.Struct("<QQQ")
-HEADER_SIZE = 64
+HEADER_SIZE: Final = 64
 #: the consumer's progress word, after the header's (count, capacity, row size)
 _CONSUMED_OFFSET = HEADER.size
 

@@ -18,7 +18,7 @@ and lookups, one preallocated command, the driver's own measurement.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, Final
 
 from pydantic import BaseModel
 
@@ -54,24 +54,30 @@ __all__ = ["Mode", "Supervisor", "SupervisorEvent"]
 #: (gripd.faults); seq counts the events from 0
 SupervisorEvent = dict[str, Any]
 
-# plain ints: IntFlag arithmetic costs microseconds per tick
-_F_IP, _F_FP, _F_IMPACT = int(Flags.IP), int(Flags.FP), int(Flags.IMPACT)
-_F_ARM_FRESH, _F_FINGER_FRESH = int(Flags.ARM_FRESH), int(Flags.FINGER_FRESH)
-_F_FAULT, _F_ESTOP, _F_OVERRUN = int(Flags.FAULT), int(Flags.ESTOP), int(Flags.OVERRUN)
-_F_HOMED = int(Flags.HOMED)
+# plain ints: IntFlag arithmetic costs microseconds per tick.  Final: compiled, each is
+# a C global (a module attribute is a dict lookup by name per use)
+_F_IP: Final = int(Flags.IP)
+_F_FP: Final = int(Flags.FP)
+_F_IMPACT: Final = int(Flags.IMPACT)
+_F_ARM_FRESH: Final = int(Flags.ARM_FRESH)
+_F_FINGER_FRESH: Final = int(Flags.FINGER_FRESH)
+_F_FAULT: Final = int(Flags.FAULT)
+_F_ESTOP: Final = int(Flags.ESTOP)
+_F_OVERRUN: Final = int(Flags.OVERRUN)
+_F_HOMED: Final = int(Flags.HOMED)
 
 # module constants: an enum member lookup per use costs on the hot path
-_UNCONFIGURED, _INACTIVE, _ACTIVE, _FAULT = (
-    Mode.UNCONFIGURED,
-    Mode.INACTIVE,
-    Mode.ACTIVE,
-    Mode.FAULT,
-)
-_ACTIVE_CODE = int(Mode.ACTIVE)
-_TORQUE = FingerMode.TORQUE
-_DONE, _FAULT_STEP, _CANCELLED = Step.DONE, Step.FAULT, Step.CANCELLED
+_UNCONFIGURED: Final = Mode.UNCONFIGURED
+_INACTIVE: Final = Mode.INACTIVE
+_ACTIVE: Final = Mode.ACTIVE
+_FAULT: Final = Mode.FAULT
+_ACTIVE_CODE: Final = int(Mode.ACTIVE)
+_TORQUE: Final = FingerMode.TORQUE
+_DONE: Final = Step.DONE
+_FAULT_STEP: Final = Step.FAULT
+_CANCELLED: Final = Step.CANCELLED
 
-_COMMANDS_PER_TICK = 4
+_COMMANDS_PER_TICK: Final = 4
 #: the e-stop fault's message when SIGUSR1 raised it (a replay tells it from the verb's)
 ESTOP_SIGNAL_MESSAGE = "e-stop (SIGUSR1)"
 

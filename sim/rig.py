@@ -39,6 +39,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 from scipy.linalg import expm
@@ -48,7 +49,7 @@ from gripd.control.arm_model import arm_step
 
 #: Rayleigh's equivalent tip mass of a cantilever, as a fraction of the strip's mass
 _CANTILEVER_MASS_FRACTION = 33.0 / 140.0
-_NOISE_BLOCK = 4096
+_NOISE_BLOCK: Final = 4096
 #: the paper's ξ1 (N·m/s²): the finger's default friction is ξ0 = ξ1 / c
 _PAPER_XI1_NM_S2 = 2.02
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Final
 
 from gripd.config import Config
 from gripd.control.arm_model import arm_step
@@ -30,10 +31,10 @@ from gripd.control.design import (
 from gripd.control.references import Move
 
 #: the breakaway ramp starts this far past the model's static level (detection slack)
-_RAMP_MARGIN = 1.05
+_RAMP_MARGIN: Final = 1.05
 #: holding this long after a move's end in the wrong count (not the one nearest the
 #: reference), the arm is moved one count (s)
-_RESEAT_AFTER_S = 0.2
+_RESEAT_AFTER_S: Final = 0.2
 
 
 class ArmMode(IntEnum):
@@ -45,6 +46,12 @@ class FingerMode(IntEnum):
     OFF = 0
     VOLTAGE = 1
     TORQUE = 2
+
+
+# the modes step() tests every tick, as C globals when compiled (not a lookup by name)
+_TRACK: Final = ArmMode.TRACK
+_TORQUE: Final = FingerMode.TORQUE
+_VOLTAGE: Final = FingerMode.VOLTAGE
 
 
 @dataclass(frozen=True)
@@ -311,7 +318,7 @@ class ControlCore:
         # both references run in every mode: the record shows Γ* from the start (Fig. 8d)
         self.arm_ref.update(t_s)
         self.torque_ref.update(t_s)
-        if self.arm_mode is ArmMode.TRACK:
+        if self.arm_mode is _TRACK:
             ref = self.arm_ref
             offset = self._arm_ffa * ref.accel + self._arm_ffv * ref.rate
             if self._arm_start:
@@ -331,7 +338,7 @@ class ControlCore:
             self.arm_voltage_v = self.arm_desired_v = 0.0
 
         mode = self.finger_mode
-        if mode is FingerMode.TORQUE:
+        if mode is _TORQUE:
             ref = self.torque_ref
             offset = (
                 self._fin_ffa * ref.accel + self._fin_ffv * ref.rate + self._coupling * torque_nm
@@ -343,7 +350,7 @@ class ControlCore:
                 ref.value - torque_nm, offset, self.finger_limit_v
             )
             self.finger_desired_v = self._finger.desired
-        elif mode is FingerMode.VOLTAGE:
+        elif mode is _VOLTAGE:
             v = self.finger_open_loop_v
             lim = self.finger_limit_v
             self.finger_desired_v = v

@@ -43,6 +43,7 @@ The observations that are not steps (``slipped``, ``lost`` as an event) are in
 from __future__ import annotations
 
 from enum import IntEnum
+from typing import Final
 
 from gripd.config import SequenceConfig
 from gripd.control.core import ControlCore
@@ -81,7 +82,16 @@ Event = tuple[float, str, str]
 OUTCOMES = ("held", "slipped", "lost", "no_object", "cancelled", "fault")
 
 #: the steps in which the grasp should hold the object (the loss check runs)
-_HOLDING = frozenset({Step.GRASP_RAMP, Step.GRASP_HOLD, Step.CARRY})
+_HOLDING: Final = frozenset({Step.GRASP_RAMP, Step.GRASP_HOLD, Step.CARRY})
+
+# the steps update() tests every tick, as C globals when compiled (not a lookup by name)
+_MOVE_TO_OBJECT: Final = Step.MOVE_TO_OBJECT
+_APPROACH: Final = Step.APPROACH
+_IMPACT: Final = Step.IMPACT
+_GRASP_RAMP: Final = Step.GRASP_RAMP
+_GRASP_HOLD: Final = Step.GRASP_HOLD
+_CARRY: Final = Step.CARRY
+_RELEASE: Final = Step.RELEASE
 
 
 class GraspSequence:
@@ -219,7 +229,7 @@ class GraspSequence:
         core = self.core
         if step in _HOLDING and self._check_hold(t_s, torque_nm):
             return
-        if step is Step.MOVE_TO_OBJECT:
+        if step is _MOVE_TO_OBJECT:
             arrived = self._arrived(t_s, position_rad)
             if arrived:
                 self.ip = True
@@ -229,7 +239,7 @@ class GraspSequence:
                 self._enter(Step.APPROACH, t_s, "I.P. on")
             elif arrived is None:
                 self._fail(t_s, "arm_not_arrived", "the arm did not reach the object position")
-        elif step is Step.APPROACH:
+        elif step is _APPROACH:
             if self.detector.update(torque_nm):
                 self.impact_t_s = t_s
                 core.finger_torque(Move.hold(p.contact_torque_nm))
@@ -239,7 +249,7 @@ class GraspSequence:
                 self._fail(
                     t_s, "no_object", f"no contact within {p.approach_timeout_s:g} s of approach"
                 )
-        elif step is Step.IMPACT:
+        elif step is _IMPACT:
             err = core.torque_ref.value - torque_nm
             if -p.track_tolerance_nm < err < p.track_tolerance_nm:
                 if self._t_ok < 0.0:
@@ -257,17 +267,17 @@ class GraspSequence:
                         "grasp_not_settled",
                         f"torque error stayed above {p.track_tolerance_nm:g} N·m",
                     )
-        elif step is Step.GRASP_RAMP:
+        elif step is _GRASP_RAMP:
             if core.torque_ref.done(t_s):
                 self._enter(Step.GRASP_HOLD, t_s)
-        elif step is Step.GRASP_HOLD:
+        elif step is _GRASP_HOLD:
             if t_s - self._t_ip >= p.hold_s:
                 self.ip = False
                 core.arm_track(
                     Move(core.arm_ref.value, p.home_position_rad, t_s, p.return_duration_s)
                 )
                 self._enter(Step.CARRY, t_s, "I.P. off")
-        elif step is Step.CARRY:
+        elif step is _CARRY:
             arrived = self._arrived(t_s, position_rad)
             if arrived:
                 if self._t_back >= 0.0:
@@ -278,6 +288,6 @@ class GraspSequence:
                 self._enter(Step.RELEASE, t_s, "F.P. on")
             elif arrived is None:
                 self._fail(t_s, "arm_not_arrived", "the arm did not reach the home position")
-        elif step is Step.RELEASE and t_s - self._t_enter >= p.release_duration_s:
+        elif step is _RELEASE and t_s - self._t_enter >= p.release_duration_s:
             core.finger_off()
             self._enter(Step.DONE, t_s)
