@@ -30,6 +30,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,8 +49,11 @@ from gripd.notify import SdNotifier, ticks_between_pings
 from gripd.ring import TickRing
 from gripd.supervisor import Mode, Supervisor, SupervisorEvent
 
-#: how long the I/O process may take to drain and close the recording at exit (s)
+#: how long the I/O process may go without progress at exit, draining the rings and
+#: closing the recording, before it is given up (s)
 IO_JOIN_S = 5.0
+#: how long the stop waits for an I/O worker that has not started taking ticks (s)
+IO_START_S = 30.0
 
 #: perf_counter stamps of the shutdown: "signal", "zero" (outputs zeroed), "closed"
 timing: dict[str, float] = {}
@@ -93,6 +97,24 @@ class _IoHandle:
             return self.proc.poll() is None
         return self.thread is not None and self.thread.is_alive()
 
+    def _patience(self, idle_s: float) -> Callable[[], bool]:
+        """Whether the worker is still worth waiting for at its stop: while it takes
+        ticks, and ``idle_s`` after the last it took; one that has taken none yet is
+        still starting (imports, the API: seconds on a slow or busy host) and gets
+        ``IO_START_S`` from now.  A fixed wait gave up on a worker still importing, and
+        the recording was never written."""
+        ring = self.channels.ticks
+        seen = [ring.consumed(), time.monotonic()]
+
+        def keep() -> bool:
+            now, consumed = time.monotonic(), ring.consumed()
+            if consumed != seen[0]:
+                seen[0], seen[1] = consumed, now
+                return True
+            return now - seen[1] < (IO_START_S if consumed == 0 else idle_s)
+
+        return keep
+
     def stop(self, timeout_s: float, hurry: bool = False) -> None:
         """Ask the worker to drain and stop (:meth:`wait` for it), at the control
         process's own priority.
@@ -105,27 +127,32 @@ class _IoHandle:
         stop = json.dumps(
             {"seq": -1, "t_s": 0.0, "kind": "internal", "name": "shutdown", "hurry": hurry}
         )
-        deadline = time.monotonic() + timeout_s
+        keep = self._patience(timeout_s)
         while True:
             self.events.retry()
             if not self.events.waiting and self.channels.events.push(stop.encode()):
                 break
-            if time.monotonic() >= deadline or not self.alive():
+            if not keep() or not self.alive():
                 break
             self.wake.poke()
             time.sleep(0.005)
         self.wake.poke()
 
     def wait(self, timeout_s: float) -> bool:
-        """After :meth:`stop`: True when the worker finished within ``timeout_s``."""
+        """After :meth:`stop`: True when the worker finished, False when it was given up
+        (no progress for ``timeout_s``, see :meth:`_patience`; a process is then sent
+        SIGTERM, its own stop, and given 1 s more)."""
         done = True
+        keep = self._patience(timeout_s)
         if self.proc is not None:
-            if not _exited(self.proc, timeout_s):
+            if not _exited(self.proc, keep):
                 done = False
                 self.proc.terminate()
-                _exited(self.proc, 1.0)
+                deadline = time.monotonic() + 1.0
+                _exited(self.proc, lambda: time.monotonic() < deadline)
         elif self.thread is not None:
-            self.thread.join(timeout_s)
+            while self.thread.is_alive() and keep():
+                self.thread.join(0.1)
             done = not self.thread.is_alive()
         if self.shared is not None:
             self.shared.close()
@@ -164,28 +191,30 @@ def _start_io_process(spec: IoSpec) -> subprocess.Popen[bytes]:
     return proc
 
 
-def _exited(proc: subprocess.Popen[bytes], timeout_s: float) -> bool:
-    """Wait up to ``timeout_s`` for the child to exit, and reap it: woken the moment it
-    exits (a pidfd), where ``Popen.wait`` with a timeout polls with a back-off of up to
-    50 ms (the stop took 24, 41 or 74 ms, in steps)."""
+def _exited(proc: subprocess.Popen[bytes], keep: Callable[[], bool]) -> bool:
+    """Wait for the child to exit while ``keep()`` says so, and reap it: woken the
+    moment it exits (a pidfd), where ``Popen.wait`` with a timeout polls with a back-off
+    of up to 50 ms (the stop took 24, 41 or 74 ms, in steps)."""
     if proc.returncode is not None:
         return True
     try:
-        fd = os.pidfd_open(proc.pid)
-    except OSError:  # a kernel before 5.3: the polling wait
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            return False
-        return True
+        fd: int | None = os.pidfd_open(proc.pid)
+    except OSError:
+        fd = None  # a kernel before 5.3: the polling wait
     try:
-        ready, _, _ = select.select([fd], [], [], timeout_s)
+        while True:
+            if fd is None:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(0.1)
+                    return True
+            elif select.select([fd], [], [], 0.1)[0]:
+                proc.wait()
+                return True
+            if not keep():
+                return False
     finally:
-        os.close(fd)
-    if not ready:
-        return False
-    proc.wait()
-    return True
+        if fd is not None:
+            os.close(fd)
 
 
 def _renice(pid: int, nice: int) -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gripd.daemon import IO_JOIN_S, IO_START_S
 from gripd.recording import read_recording
 from gripd.ring import Flags
 from gripd.supervisor import Mode
@@ -269,3 +270,44 @@ def test_the_io_process_is_niced_only_where_it_can_share_a_cpu_with_the_control_
             d.signal(signal.SIGTERM)
             rc, err, _ = d.finish()
         assert rc == 0, err
+
+
+#: put on PYTHONPATH: gripd's I/O process (and only it) waits at its start until the
+#: file GRIPD_TEST_GO names exists, as on a host where its imports take that long
+_SLOW_START = """
+import os, pathlib, time
+if b"io_process_entry" in pathlib.Path("/proc/self/cmdline").read_bytes():
+    go = pathlib.Path(os.environ["GRIPD_TEST_GO"])
+    while not go.exists():
+        time.sleep(0.01)
+"""
+
+
+def test_an_io_process_still_starting_is_waited_for_and_keeps_every_tick(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SIGTERM before the I/O process has taken a tick (still importing): the stop
+    waits for it beyond IO_JOIN_S, and the recording holds every tick the loop ran.
+    (It was given up after IO_JOIN_S: no recording at all.)"""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_SLOW_START)
+    go = tmp_path / "go"
+    monkeypatch.setenv("PYTHONPATH", str(site))
+    monkeypatch.setenv("GRIPD_TEST_GO", str(go))
+    with gripd_run(tmp_path) as d:
+        d.wait_for("READY=1")
+        pidfd = os.pidfd_open(d.proc.pid)
+        try:
+            d.signal(signal.SIGTERM)
+            gave_up, _, _ = select.select([pidfd], [], [], IO_JOIN_S + 1.0)
+            assert not gave_up, "gripd did not wait for its I/O process still starting"
+            go.touch()
+        finally:
+            os.close(pidfd)
+        rc, err, stats = d.finish(timeout_s=IO_START_S)
+    assert rc == 0, err
+    assert stats["io_closed_cleanly"] is True
+    rows = _rows(d.out)
+    assert len(rows) == stats["loop"]["ticks"] + 1  # + the shutdown tick
+    assert rows[-1]["mode"] == Mode.SHUTDOWN
