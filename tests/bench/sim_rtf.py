@@ -23,6 +23,7 @@ compare figures from one run only.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import shutil
@@ -39,13 +40,12 @@ REPO = Path(__file__).resolve().parents[2]
 #: main when issue 12 started: the speed every figure here is compared with
 BASELINE = "532831a"
 
-#: run in a child: the reference workload, then one simulation; prints JSON
-CHILD = r"""
-import json, math, sys, time
-import gripd
-from gripd import config
-from gripd.simulate import run_simulation
-def ref():
+
+def reference_workload_ms() -> float:
+    """A fixed pure-Python workload (best of 3, ms): how fast this host runs Python now."""
+    import math
+    import time
+
     best = float("inf")
     for _ in range(3):
         t0 = time.perf_counter()
@@ -54,12 +54,24 @@ def ref():
             x = 0.999 * x + abs(math.sin(i * 1e-3))
         best = min(best, time.perf_counter() - t0)
     return best * 1e3
-r = ref()
+
+
+#: run in a child: the reference workload (the function above, its source), then one
+#: simulation; prints JSON
+CHILD = (
+    inspect.getsource(reference_workload_ms)
+    + r"""
+import json, sys
+import gripd
+from gripd import config
+from gripd.simulate import run_simulation
+r = reference_workload_ms()
 s = run_simulation(config.load(sys.argv[1])).summary
 print(json.dumps({"ref_ms": r, "rtf": s["realtime_factor"], "file": gripd.__file__,
                   "compiled": getattr(gripd, "compiled", lambda: False)(),
                   "arm_max_abs_error_rad": s["arm_max_abs_error_rad"]}))
 """
+)
 
 
 def baseline_tree(rev: str) -> Path:
