@@ -128,8 +128,9 @@ def test_a_fault_the_boards_do_not_clear_is_still_refused(tmp_path: Path) -> Non
 #: test_overtemp_refused_while_hot_cleared_once_cool: the arm board hot from 0.1 s for
 #: this long (plant time, which the stepped loop's 2 ms floor keeps from running ahead
 #: of the wall clock): the client's first reset, sent as soon as it sees the fault, must
-#: come within it (a harness bound, like api_helpers.REPLY_TIMEOUT_S)
-HOT_S = 2.0
+#: come within it, less the 0.5 s its refusal waits (a harness bound, like
+#: api_helpers.REPLY_TIMEOUT_S: 5 s leaves a busy or slow host's client 4.5 s)
+HOT_S = 5.0
 
 
 def test_overtemp_refused_while_hot_cleared_once_cool(tmp_path: Path) -> None:
