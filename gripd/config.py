@@ -432,6 +432,10 @@ class EmulatorFaults(_Section):
     #: a sensor frame is damaged with this probability: a byte changed (serial), a wrong
     #: DLC (CAN)
     corrupt_probability: Annotated[float, Field(ge=0, le=1)] = 0.0
+    #: each command frame (ARM_CMD, FINGER_CMD) is lost on its way to the board with this
+    #: probability: the board never sees it (no drive, no watchdog feed, LAST_CMD_COUNTER
+    #: left behind)
+    command_drop_probability: Annotated[float, Field(ge=0, le=1)] = 0.0
     #: from this time on the boards are dead: no frames sent, commands ignored
     stop_after_s: NonNeg | None = None
     #: CAN only: error_frame_count error frames (protocol violation) at this time

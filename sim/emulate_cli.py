@@ -55,6 +55,12 @@ _FAULT_FLAGS: tuple[tuple[str, str, str, str], ...] = (
         "P",
         "damage each sensor frame with probability P (serial: a byte; CAN: its DLC)",
     ),
+    (
+        "--command-drop-probability",
+        "command_drop_probability",
+        "P",
+        "lose each command frame on its way to the board with probability P",
+    ),
     ("--stop-after", "stop_after_s", "S", "stop answering at S (the boards die)"),
     ("--error-frames-at", "error_frames_at_s", "S", "CAN: send error frames at S"),
     ("--error-frame-count", "error_frame_count", "N", "how many (default 5)"),

@@ -568,6 +568,8 @@ class Emulator:
         self.rx_while_dead = 0
         self.plant_catchups = 0
         self.dropped = 0
+        #: command frames lost on their way to the boards (command_drop_probability)
+        self.commands_dropped = 0
         self.delayed = 0
         self.corrupted = 0
         self.frozen_repeats = 0
@@ -726,12 +728,12 @@ class Emulator:
             self._on_sync(data, now)  # in lock-step the plant's clock, boards dead or alive
         elif self._dead(now):
             self.rx_while_dead += 1
-        elif arbitration_id == ARM_CMD_ID:
-            self._on_command(self.arm, data, now)
-        elif arbitration_id == FINGER_CMD_ID:
-            self._on_command(self.finger, data, now)
-        else:
+        elif arbitration_id not in (ARM_CMD_ID, FINGER_CMD_ID):
             self.rx_unknown += 1
+        elif (p := self.knobs.command_drop_probability) and self._rng.random() < p:
+            self.commands_dropped += 1  # lost on the way: the board never sees it
+        else:
+            self._on_command(self.arm if arbitration_id == ARM_CMD_ID else self.finger, data, now)
 
     def _on_sync(self, data: bytes, now: float) -> None:
         try:
@@ -1146,6 +1148,7 @@ class Emulator:
             },
             "faults_injected": {
                 "dropped": self.dropped,
+                "commands_dropped": self.commands_dropped,
                 "delayed": self.delayed,
                 "corrupted": self.corrupted,
                 "frozen_repeats": self.frozen_repeats,

@@ -21,7 +21,9 @@ from gripd.faults import CODES
 from gripd.health import CLEAR_WINDOWS, Grade, Health
 from gripd.recording import read_recording
 from gripd.supervisor import Mode, Supervisor
+from tests.api_helpers import wait_until
 from tests.daemon_helpers import gripd_run, io_process
+from tests.wire_helpers import rig_over_a_pty
 
 TICKS_PER_S = 500
 
@@ -138,6 +140,29 @@ def test_board_status_frames_confirm_our_commands_or_not() -> None:
         drv._on_frame(ARM_STATUS_ID, encode_arm_status(0, 0, tick & 0xFF, last & 0xFF), 0.0)
     errors, confirmed, unconfirmed = drv.counters()
     assert (errors, confirmed, unconfirmed) == (0, 200, 100)
+
+
+def test_commands_lost_on_the_way_to_the_boards_warn_commands_unconfirmed(
+    tmp_path: Path,
+) -> None:
+    """Two processes over a pty: the emulator loses a fifth of the command frames before
+    the boards see them, so the boards' status frames carry a LAST_CMD_COUNTER behind
+    ours, and gripd warns commands_unconfirmed (status, the event, the recording) while
+    the rig stays inactive: a warning never touches the outputs."""
+    rig = "unconfirmed"
+    with rig_over_a_pty(tmp_path, rig, "--command-drop-probability", "0.2") as (d, c, stats):
+
+        def warned() -> dict[str, Any] | None:
+            st = c.call(rig, "status")
+            return dict(st) if "commands_unconfirmed" in st["warnings"] else None
+
+        st = wait_until(warned, "the commands_unconfirmed warning")
+        assert st["mode"] == "inactive" and st["faults"] == [], st
+    assert stats["emulator"]["faults_injected"]["commands_dropped"] > 0
+    assert stats["gripd"]["driver"]["boards"], stats["gripd"]["driver"]
+    events = read_recording(d.out / "recording.mcap").events
+    raised = [ev for ev in events if ev["name"] == "commands_unconfirmed"]
+    assert raised and "did not confirm our commands" in raised[0]["detail"], raised
 
 
 def _warnings(msg: str) -> set[str]:
