@@ -41,7 +41,7 @@ from gripd.control.sequence import FINAL_STEPS
 from gripd.errors import GripdError
 from gripd.faults import DISK_CLEAR, EVENT_KINDS, FaultRegistry
 from gripd.files import write_whole
-from gripd.ipc import Channels, Layout, SharedChannels
+from gripd.ipc import Channels, Layout, SharedChannels, drain
 from gripd.ring import FIELD_NAMES, Flags
 
 _PR_SET_PDEATHSIG = 1
@@ -249,7 +249,7 @@ class IoWorker:
             while not self._stop:
                 with contextlib.suppress(InterruptedError):
                     select.select([self.wake_fd], [], [], spec.poll_s)
-                self._drain_wake()
+                drain(self.wake_fd)
                 self._pump()
                 self._check_disk()
                 if spec.status_line:
@@ -394,13 +394,6 @@ class IoWorker:
             return False
         self.api = api
         return True
-
-    def _drain_wake(self) -> None:
-        try:
-            while os.read(self.wake_fd, 4096):
-                pass
-        except BlockingIOError:
-            pass
 
     def _deliver_replies(self) -> None:
         raw = self.ch.replies.pop()
@@ -748,9 +741,7 @@ def io_process_main(spec: IoSpec) -> None:
     signal.signal(signal.SIGTERM, lambda _sig, _frame: sigterm(workers))
     assert spec.shm is not None and spec.wake is not None
     shared = SharedChannels(spec.layout, spec.shm)
-    fd = spec.wake
-    os.set_blocking(fd, False)
-    worker = IoWorker(spec, shared.channels, fd)
+    worker = IoWorker(spec, shared.channels, spec.wake)  # non-blocking: Wakeup's pipe2
     workers.append(worker)
     code = 1
     try:

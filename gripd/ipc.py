@@ -188,12 +188,14 @@ class Wakeup:
         except BlockingIOError:
             pass  # already poked and not yet drained: one wake-up is enough
 
-    def drain(self) -> None:
-        try:
-            while os.read(self.r, 4096):
-                pass
-        except BlockingIOError:
+
+def drain(fd: int) -> None:
+    """Read a non-blocking wake-up pipe (:class:`Wakeup`'s read end) empty."""
+    try:
+        while os.read(fd, 4096):
             pass
+    except BlockingIOError:
+        pass
 
 
 # ---------------------------------------------------------------------- control side
