@@ -1,6 +1,10 @@
 """`make bench`: every benchmark in turn, figures printed, JSON kept under build/bench/.
 
-    python -m tests.bench.run_all [--quick]
+    python -m tests.bench.run_all [--quick] [--only NAME ...]
+
+Last, issue 12's figures of this run in one table (tests.bench.summary): old and
+new real-time factors with their reference workloads, the control thread's compute
+p50/p99 with the same run's cyclictest, batch cycles per minute.
 
 --quick shortens the timed runs (for a smoke test); the figures in the
 issue notes come from the full run.
@@ -15,12 +19,14 @@ import sys
 import time
 from pathlib import Path
 
+from tests.bench.summary import summary
+
 REPO = Path(__file__).resolve().parents[2]
 OUT = REPO / "build" / "bench"
 
 #: (module, arguments for a full run, arguments for --quick)
 BENCHES: list[tuple[str, list[str], list[str]]] = [
-    ("tests.bench.sim_rtf", ["--runs", "5"], ["--runs", "2"]),
+    ("tests.bench.sim_rtf", ["--runs", "5", "--batch", "200"], ["--runs", "2"]),
     ("tests.bench.robustness", [], []),
     ("tests.bench.loop_latency", ["--duration", "60"], ["--duration", "10"]),
     ("tests.bench.shutdown", ["--runs", "30"], ["--runs", "3", "--fuzz-steps", "10"]),
@@ -43,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     failed = []
+    started = time.time()
     for module, full, quick in BENCHES:
         name = module.rsplit(".", 1)[-1]
         if args.only and name not in args.only:
@@ -63,10 +70,15 @@ def main(argv: list[str] | None = None) -> int:
             "--json",
             str(OUT / f"{name}.json"),
         ]
+        (OUT / f"{name}.json").unlink(missing_ok=True)  # a failed run leaves none
         rc = subprocess.call(cmd, cwd=REPO)
         print(f"=== {name}: exit {rc} in {time.monotonic() - t0:.0f} s", flush=True)
         if rc != 0:
             failed.append(name)
+    lines, missing = summary(OUT, since=started)
+    print("\n" + "\n".join(lines))
+    if missing:
+        print(f"  (not in this run: {', '.join(missing)})")
     if failed:
         print(f"\nbenchmarks that failed or are missing: {', '.join(failed)}")
         return 1
