@@ -99,6 +99,19 @@ class GraspSequence:
 
     def __init__(self, params: SequenceConfig, core: ControlCore) -> None:
         self.p = params
+        # the limits update() reads every tick, as native floats: compiled, a field of
+        # this object each, not an attribute lookup on the pydantic model (its class's
+        # MRO, then its __dict__) per use
+        self._lost_fraction = params.lost_fraction
+        self._lost_s = params.lost_s
+        self._arrive_tolerance_rad = params.arrive_tolerance_rad
+        self._arrive_timeout_s = params.arrive_timeout_s
+        self._approach_timeout_s = params.approach_timeout_s
+        self._track_tolerance_nm = params.track_tolerance_nm
+        self._track_settle_s = params.track_settle_s
+        self._track_timeout_s = params.track_timeout_s
+        self._hold_s = params.hold_s
+        self._release_duration_s = params.release_duration_s
         self.core = core
         self.step = Step.IDLE
         self.events: list[Event] = []
@@ -168,22 +181,22 @@ class GraspSequence:
         lost_s (or the release starts first).  A dip that comes back for a moment and
         drops again is one dip.
         """
-        p = self.p
         if self.lost:
             return False
         ref = self.core.torque_ref.value
-        if torque_nm >= p.lost_fraction * ref:
+        if torque_nm >= self._lost_fraction * ref:
             if self._t_low >= 0.0:
                 if self._t_back < 0.0:
                     self._t_back = t_s
-                elif t_s - self._t_back >= p.lost_s:
+                elif t_s - self._t_back >= self._lost_s:
                     self._slip(t_s)
             return False
         if self._t_low < 0.0:
             self._t_low = t_s
         self._t_back = -1.0
-        if t_s - self._t_low < p.lost_s:
+        if t_s - self._t_low < self._lost_s:
             return False
+        p = self.p
         self.lost = True
         self._t_low = -1.0
         why = f"Γ below {p.lost_fraction:g} Γ* ({ref:.3g} N·m) for {p.lost_s:g} s"
@@ -217,9 +230,9 @@ class GraspSequence:
         ref = self.core.arm_ref
         if not ref.done(t_s):
             return False
-        if abs(ref.end - position_rad) < self.p.arrive_tolerance_rad:
+        if abs(ref.end - position_rad) < self._arrive_tolerance_rad:
             return True
-        if t_s - ref.end_s > self.p.arrive_timeout_s:
+        if t_s - ref.end_s > self._arrive_timeout_s:
             return None
         return False
 
@@ -245,23 +258,24 @@ class GraspSequence:
                 core.finger_torque(Move.hold(p.contact_torque_nm))
                 self._t_ok = -1.0
                 self._enter(Step.IMPACT, t_s, f"residual {self.detector.residual_nm:.3g} N·m")
-            elif t_s - self._t_enter > p.approach_timeout_s:
+            elif t_s - self._t_enter > self._approach_timeout_s:
                 self._fail(
                     t_s, "no_object", f"no contact within {p.approach_timeout_s:g} s of approach"
                 )
         elif step is _IMPACT:
             err = core.torque_ref.value - torque_nm
-            if -p.track_tolerance_nm < err < p.track_tolerance_nm:
+            tol = self._track_tolerance_nm
+            if -tol < err < tol:
                 if self._t_ok < 0.0:
                     self._t_ok = t_s
-                if t_s - self._t_ok >= p.track_settle_s:
+                if t_s - self._t_ok >= self._track_settle_s:
                     core.finger_torque(
                         Move(p.contact_torque_nm, p.grasp_torque_nm, t_s, p.ramp_duration_s)
                     )
                     self._enter(Step.GRASP_RAMP, t_s)
             else:
                 self._t_ok = -1.0
-                if t_s - self._t_enter > p.track_timeout_s:
+                if t_s - self._t_enter > self._track_timeout_s:
                     self._fail(
                         t_s,
                         "grasp_not_settled",
@@ -271,7 +285,7 @@ class GraspSequence:
             if core.torque_ref.done(t_s):
                 self._enter(Step.GRASP_HOLD, t_s)
         elif step is _GRASP_HOLD:
-            if t_s - self._t_ip >= p.hold_s:
+            if t_s - self._t_ip >= self._hold_s:
                 self.ip = False
                 core.arm_track(
                     Move(core.arm_ref.value, p.home_position_rad, t_s, p.return_duration_s)
@@ -288,6 +302,6 @@ class GraspSequence:
                 self._enter(Step.RELEASE, t_s, "F.P. on")
             elif arrived is None:
                 self._fail(t_s, "arm_not_arrived", "the arm did not reach the home position")
-        elif step is _RELEASE and t_s - self._t_enter >= p.release_duration_s:
+        elif step is _RELEASE and t_s - self._t_enter >= self._release_duration_s:
             core.finger_off()
             self._enter(Step.DONE, t_s)
