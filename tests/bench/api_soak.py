@@ -160,12 +160,12 @@ class Session:
         self.subs: list[Any] = []
         self.estops = seed % 10 == 1 and role == "operator"  # one operator e-stops now and then
         self.last_estop = time.monotonic()
-        self.alive = self.session.liveliness().declare_subscriber(self.keys.alive, self._alive)
+        # with the token's history: a subscriber without it is not told when a link drop
+        # takes a token it was never sent, so a session's first drop went uncounted
+        self.alive = self.client.watch_alive(self._alive)
 
-    def _alive(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind == zenoh.SampleKind.DELETE:
+    def _alive(self, rig: str, up: bool) -> None:
+        if rig == self.rig and not up:
             with self.lock:
                 self.tally.rig_lost.append(round(time.monotonic(), 1))
 
@@ -609,6 +609,8 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
         "wrong_replies": len(wrong),
         "lost_with_link": len(with_link),
         "link_drops": len(drops),
+        "link_drop_times": drops,
+        "wrong": wrong,
         "undeclared_codes": undeclared,
         "io_rss_mb": {
             "idle": idle,
