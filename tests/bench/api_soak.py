@@ -30,15 +30,19 @@ as a figure (``--png``) and checked against the bounds below; the loop's figures
 from the daemon's ``--stats-json`` at the end, next to cyclictest's, with the faults it
 raised and the stall watch's longest pause (``io.longest_stall_s``).  Each session also
 watches the rig's liveliness: a query that got nothing near a moment its link closed
-(the daemon's 0.5 s lease: either side went that long without a CPU) is counted as lost
-with the link, apart from the rest.  The clients run on the I/O process's CPU (on a rig
-they are other machines): their CPU time and the host's load are printed with the rest.
+(the daemon's lease, ``api.lease_s``: nothing from the daemon for that long) is counted
+as lost with the link, apart from the rest.  The clients run on the I/O process's CPU
+(on a rig they are other machines): their CPU time and the host's load are printed with
+the rest.  ``--pause S`` starves the host on demand: the I/O process (or, with
+``--pause-target client``, each client process in turn) SIGSTOPped for S seconds every
+``--pause-every`` seconds; a pause shorter than the lease must cost no reply.
 tests/test_api_soak.py runs a short version (memory and replies only).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -88,7 +92,7 @@ class Tally:
     #: seconds waited, when sent (monotonic s), the codes that came)
     wrong: list[tuple[str, int, int, float, float, list[str]]] = field(default_factory=list)
     #: when (monotonic s) a session saw the rig's liveliness token go: its link to the
-    #: daemon closed (nothing from the daemon for its lease, 0.5 s), which ends every
+    #: daemon closed (nothing from the daemon for its lease, api.lease_s), which ends every
     #: query in flight on it without a reply, and the next ones until it reconnects
     rig_lost: list[float] = field(default_factory=list)
     #: error replies whose code the verb does not declare (docs/api.md): (verb, code)
@@ -330,8 +334,8 @@ def client_main(
     runnable and waiting 35-38 s of 120, up to 2.2 s at a time, and io_stalled at 3 s;
     at nice 0 (gripd.io_worker.io_nice, the control thread on a CPU of its own) 10 s,
     0.8 s at most.  A session of their own at autogroup nice 19 starved the clients
-    instead: they took the daemon's keep-alives too late for its 0.5 s lease and closed
-    their links 131 times in 2 minutes.
+    instead: they took the daemon's keep-alives too late for its lease (then 0.5 s) and
+    closed their links 131 times in 2 minutes.
     """
     os.nice(19 - os.nice(0))
     tally = Tally()
@@ -448,10 +452,14 @@ def soak(
     every_s: float,
     rate_hz: float,
     extra: tuple[str, ...] = (),
+    pauses: Pauses | None = None,
 ) -> Any:
     """Run the soak; its figures (memory curve, tallies, the daemon's stats)."""
     proc, endpoint = start_daemon(tmp, realtime, extra)
     clients: list[subprocess.Popen[str]] = []
+    paused: list[tuple[float, str]] = []
+    stop_pausing = threading.Event()
+    pauser: threading.Thread | None = None
     try:
         wait_ready(proc, endpoint, tmp)
         pids = {"control": proc.pid, "io": io_process(proc.pid)}
@@ -498,6 +506,11 @@ def soak(
             assert c.stdin is not None
             c.stdin.write("go\n")
             c.stdin.flush()
+        if pauses is not None:
+            targets = [pids["io"]] if pauses.target == "io" else [c.pid for c in clients]
+            args = (pauses, targets, t_go + duration_s, stop_pausing, paused)
+            pauser = threading.Thread(target=_pause_now_and_then, args=args)
+            pauser.start()
         while any(c.poll() is None for c in clients):
             time.sleep(every_s)  # the sampling period: what this loop is for
             label = "warmup" if time.monotonic() - t_go < WARMUP_S else "soak"
@@ -517,6 +530,9 @@ def soak(
         out_bytes = (tmp / "gripd.stdout").stat().st_size
         stats = json.loads((tmp / "stats.json").read_text())
     finally:
+        stop_pausing.set()
+        if pauser is not None:
+            pauser.join()  # every process it stopped continued
         for c in clients:
             if c.poll() is None:
                 c.kill()
@@ -536,7 +552,41 @@ def soak(
         "stderr_tail": err[-2000:],
         "stdout_bytes": out_bytes,
         "stats": stats,
+        "pauses": paused,
     }
+
+
+@dataclass(frozen=True)
+class Pauses:
+    """A starved host on demand: every ``every_s``, one process SIGSTOPped for
+    ``seconds`` (the I/O process, or the client processes in turn), then continued."""
+
+    seconds: float
+    every_s: float
+    target: str  # "io" or "client"
+
+
+def _pause_now_and_then(
+    pauses: Pauses,
+    targets: list[int],
+    until: float,
+    stop: threading.Event,
+    paused: list[tuple[float, str]],
+) -> None:
+    n = 0
+    while not stop.wait(pauses.every_s) and time.monotonic() + pauses.seconds < until:
+        pid = targets[n % len(targets)]
+        n += 1
+        t = time.monotonic()
+        try:
+            os.kill(pid, signal.SIGSTOP)
+            stop.wait(pauses.seconds)  # the pause itself
+        except ProcessLookupError:  # it ended: the soak says why
+            return
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+        paused.append((round(t, 1), f"{pauses.target} {pid}"))
 
 
 def _clients_cpu(clients: list[subprocess.Popen[str]]) -> dict[str, float]:
@@ -629,7 +679,7 @@ def summary(result: dict[str, Any]) -> dict[str, Any]:
 
 
 #: how close (s) to a link drop a query without any reply counts as lost with it: the
-#: client gives up the link a lease (0.5 s) after the daemon went silent, and reconnects
+#: client gives up the link a lease (api.lease_s) after the daemon went silent, reconnects
 #: within about a second after (a query sent meanwhile finds no queryable and ends at once)
 LINK_DROP_WINDOW_S = 3.0
 
@@ -683,6 +733,14 @@ def main(argv: list[str] | None = None) -> int:
         help="a setting of the daemon's besides configs/sim.yaml (e.g. loop.io_stall_s=15)",
     )
     ap.add_argument("--every", type=float, default=2.0, help="memory sampling period (s)")
+    ap.add_argument(
+        "--pause",
+        type=float,
+        metavar="S",
+        help="a starved host on demand: SIGSTOP the --pause-target for S seconds now and then",
+    )
+    ap.add_argument("--pause-every", type=float, default=10.0, metavar="S")
+    ap.add_argument("--pause-target", choices=("io", "client"), default="io")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--png", type=Path, default=REPO / "build" / "bench" / "api_soak.png")
     ap.add_argument("--client", metavar="ENDPOINT", help=argparse.SUPPRESS)
@@ -714,7 +772,12 @@ def main(argv: list[str] | None = None) -> int:
     t.start()
     with tempfile.TemporaryDirectory(prefix="gripd-bench-soak-") as tmp:
         sets = tuple(args.set)
-        result = soak(args.duration, args.sessions, Path(tmp), True, args.every, args.rate, sets)
+        pauses = (
+            None if args.pause is None else Pauses(args.pause, args.pause_every, args.pause_target)
+        )
+        result = soak(
+            args.duration, args.sessions, Path(tmp), True, args.every, args.rate, sets, pauses
+        )
     t.join()
     verdict = summary(result)
     plot(result, args.png)
@@ -783,6 +846,14 @@ def main(argv: list[str] | None = None) -> int:
         ]
     }
     print(f"faults and warnings the daemon raised (count): {raised}")
+    if args.pause is not None:
+        drops = [d for t in result["tallies"] for d in t["rig_lost"]]
+        after = [d for d in drops if any(0 <= d - t <= args.pause + 1 for t, _ in result["pauses"])]
+        print(
+            f"pauses: {len(result['pauses'])} of {args.pause:g} s ({args.pause_target}, one every "
+            f"{args.pause_every:g} s); link drops during or just after one: {len(after)}, "
+            f"elsewhere: {len(drops) - len(after)}"
+        )
     print(f"the daemon's API counters: {result['api']}")
     print(f"the daemon wrote {result['stdout_bytes']} bytes to stdout")
     print(f"figure: {args.png}")
