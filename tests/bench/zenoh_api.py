@@ -31,12 +31,14 @@ round trip, compared with the status round trip plus one tick (goal: not more); 
 loop's wake-up latency p99 and overruns from each run's ``--stats-json`` (goal: loaded
 no more than 10 % worse, no more overruns); telemetry delivered against the daemon's
 own MCAP recording (goal 100 % of the ticks while subscribed); the liveliness times
-(goal < 1 s).
+(goal: SIGKILL < 1 s, SIGSTOP within ``api.lease_s`` + 0.1 s) and what the same client saw
+of ``state`` (a faster sign of a hung daemon than the lease, docs/api.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import queue
@@ -55,6 +57,7 @@ from gripd.api import telemetry
 from gripd.api.client import Client
 from gripd.api.protocol import Keys
 from gripd.api.zconfig import ClientOptions, read_password
+from gripd.config import ApiConfig
 from gripd.errors import ApiError
 from gripd.recording import read_recording
 from tests.bench.common import free_port, write_json
@@ -65,6 +68,8 @@ REPO = Path(__file__).resolve().parents[2]
 CPUS = sorted(os.sched_getaffinity(0))
 CONTROL_CPU = CPUS[-1]
 RIG = "bench"
+#: how long the liveliness run watches ``state`` before each SIGSTOP (s)
+STATE_WATCH_S = 5.0
 
 
 def _start(
@@ -286,18 +291,34 @@ def loaded_run(duration_s: float, rate_hz: float, tmp: Path, live: bool = False)
 def liveliness_run(tmp: Path, stops: int = 3, kills: int = 1) -> dict[str, Any]:
     """Seconds from SIGSTOP (every gripd process) and from SIGKILL to the token's removal,
     seen by a client's liveliness subscriber; ``kills`` daemons, one SIGKILL each (the
-    first also SIGSTOPped ``stops`` times first)."""
+    first also SIGSTOPped ``stops`` times first).  The same client watches ``state``:
+    the longest gap between two while the daemon ran (what a client that takes missing
+    ``state`` for a hung daemon must wait longer than), and the last one's arrival
+    after each SIGSTOP (what it would have waited from)."""
     stop_s: list[float] = []
-    kill_s = [_liveliness_one(tmp, k, stops if k == 0 else 0, stop_s) for k in range(kills)]
-    return {"sigstop_s": stop_s, "sigkill_s": kill_s}
+    state: dict[str, list[float]] = {"gaps_s": [], "last_after_stop_s": []}
+    kill_s = [_liveliness_one(tmp, k, stops if k == 0 else 0, stop_s, state) for k in range(kills)]
+    return {
+        "sigstop_s": stop_s,
+        "sigkill_s": kill_s,
+        "lease_s": ApiConfig().lease_s,
+        "state_gap_max_s": max(state["gaps_s"], default=float("nan")),
+        "state_last_after_stop_s": state["last_after_stop_s"],
+    }
 
 
-def _liveliness_one(tmp: Path, k: int, stops: int, stop_s: list[float]) -> float:
+def _liveliness_one(
+    tmp: Path, k: int, stops: int, stop_s: list[float], state: dict[str, list[float]]
+) -> float:
     """One daemon: ``stops`` SIGSTOPs (their times appended to ``stop_s``), a SIGKILL."""
     proc, endpoint, _ = _start(120.0, tmp, f"liveliness-{k}")
     seen: queue.Queue[tuple[float, bool]] = queue.Queue()
+    arrivals: list[float] = []
     c = _client(endpoint)
     sub = c.watch_alive(lambda rig, up: seen.put((time.perf_counter(), up)) if rig == RIG else None)
+    states = c.session.declare_subscriber(
+        Keys(RIG).state, lambda _s: arrivals.append(time.perf_counter())
+    )
 
     def until(up: bool) -> float:
         while True:
@@ -309,10 +330,16 @@ def _liveliness_one(tmp: Path, k: int, stops: int, stop_s: list[float]) -> float
         until(True)
         pids = [proc.pid, *children(proc.pid)]
         for _ in range(stops):
+            t_up = time.perf_counter()
+            time.sleep(STATE_WATCH_S)  # the daemon runs: its state to watch
             t0 = time.perf_counter()
             for pid in pids:
                 os.kill(pid, signal.SIGSTOP)
-            stop_s.append(until(False) - t0)
+            t_gone = until(False)
+            stop_s.append(t_gone - t0)
+            got = [t for t in arrivals if t_up <= t <= t_gone]
+            state["gaps_s"] += [b - a for a, b in itertools.pairwise(t for t in got if t <= t0)]
+            state["last_after_stop_s"].append(got[-1] - t0 if got else float("nan"))
             for pid in pids:
                 os.kill(pid, signal.SIGCONT)
             until(True)
@@ -320,6 +347,7 @@ def _liveliness_one(tmp: Path, k: int, stops: int, stop_s: list[float]) -> float
         proc.kill()
         return until(False) - t0
     finally:
+        states.undeclare()
         sub.undeclare()
         c.close()
         if proc.poll() is None:
@@ -340,14 +368,25 @@ def _loop(stats: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+#: how much later than the lease a hung daemon may leave its clients' view (s)
+STOP_MARGIN_S = 0.1
+
+
 def _print_liveliness(alive: dict[str, Any]) -> None:
     kills = np.array(alive["sigkill_s"]) * 1e3
-    worst = max(kills.max() / 1e3, *alive["sigstop_s"])
+    lease_s = alive["lease_s"]
+    met = kills.max() < 1e3 and max(alive["sigstop_s"], default=0.0) <= lease_s + STOP_MARGIN_S
     print(
         f"liveliness: gone after SIGKILL ({len(kills)} daemons) p50 {np.median(kills):.0f} ms, "
         f"min {kills.min():.0f}, max {kills.max():.0f} ms; after SIGSTOP "
-        f"{', '.join(f'{s * 1e3:.0f}' for s in alive['sigstop_s'])} ms "
-        f"(goal < 1 s: {'met' if worst < 1.0 else 'NOT met'})"
+        f"{', '.join(f'{s * 1e3:.0f}' for s in alive['sigstop_s'])} ms (api.lease_s "
+        f"{lease_s:g} s; goal: SIGKILL < 1 s, SIGSTOP <= the lease + {STOP_MARGIN_S:g} s: "
+        f"{'met' if met else 'NOT met'})"
+    )
+    last = ", ".join(f"{s * 1e3:+.0f}" for s in alive["state_last_after_stop_s"])
+    print(
+        f"state: the longest gap between two while the daemon ran "
+        f"{alive['state_gap_max_s'] * 1e3:.0f} ms; the last one came {last} ms after SIGSTOP"
     )
 
 
