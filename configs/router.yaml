@@ -13,7 +13,7 @@
 # (mode 0600) and each rig its own account, listed among the operators.
 router:
   listen: [tcp/127.0.0.1:7446]   # loopback; a lab router listens on its LAN address
-  lease_s: 0.5                   # a rig that stops answering is gone after this long
+  lease_s: 2.0                   # rigs and clients drop a router silent this long
   auth:
     required: true
     users_file: configs/sim-users.txt

@@ -641,9 +641,12 @@ class ApiConfig(_Section):
     #: endpoints this daemon connects to (other daemons, a router)
     connect: list[Endpoint] = []
     multicast_scouting: bool = False
-    #: Zenoh transport lease: a daemon that stops answering (hung, host gone) disappears
-    #: from its peers' view (liveliness, routing) this long after its last message
-    lease_s: Annotated[float, Field(ge=0.1, le=60)] = 0.5
+    #: Zenoh transport lease, announced to every node this daemon links with: they drop
+    #: the link when they hear nothing from it for this long, so a hung daemon (or host)
+    #: leaves their view (liveliness, routing) then, and so does one whose I/O process
+    #: waits that long for a CPU, its clients' queries in flight lost (docs/api.md, "The
+    #: lease cuts both ways": 2 s rides out the stalls of a busy host)
+    lease_s: Annotated[float, Field(ge=0.1, le=60)] = 2.0
     state_rate_hz: Annotated[float, Field(gt=0, le=1000)] = 50.0
     telemetry_batch_ticks: Annotated[int, Field(ge=1, le=1000)] = 25
     #: request payloads larger than this get a `too_large` reply (up to the Zenoh message
@@ -677,8 +680,10 @@ class RouterSection(_Section):
 
     #: endpoints the router listens on (rigs and clients connect here)
     listen: Annotated[list[Endpoint], Field(min_length=1)] = ["tcp/127.0.0.1:7446"]
-    #: a rig or client that stops answering disappears this long after its last message
-    lease_s: Annotated[float, Field(ge=0.1, le=60)] = 0.5
+    #: the lease the router announces: its rigs and clients drop their link to a router
+    #: they hear nothing from for this long (a rig that hangs goes after its own
+    #: api.lease_s: each side is held to the lease it announced)
+    lease_s: Annotated[float, Field(ge=0.1, le=60)] = 2.0
     #: the same users file and roles as a daemon's api.auth: the router enforces them
     #: for every rig behind it (a rig connects as one of the operators)
     auth: ApiAuthConfig = ApiAuthConfig()

@@ -297,7 +297,10 @@ def test_server_config_is_loopback_explicit_and_carries_the_lease(tmp_path: Path
     conf = server_config(api)
     assert conf["scouting"]["multicast"]["enabled"] is False
     assert conf["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
-    assert conf["transport"]["link"]["tx"]["lease"] == 500
+    # the lease its clients hold it to: 2 s, not Zenoh's 10 s nor the 0.5 s whose links a
+    # busy host's stalls closed (docs/api.md, "The lease cuts both ways")
+    assert conf["transport"]["link"]["tx"]["lease"] == 2000
+    assert conf["transport"]["link"]["tx"]["keep_alive"] == 4
     assert conf["transport"]["auth"]["usrpwd"]["password"] == "s3cret"
     # what clients can make the daemon hold: no shared memory, sessions and messages capped
     assert conf["transport"]["shared_memory"]["enabled"] is False
