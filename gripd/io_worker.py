@@ -270,8 +270,12 @@ class IoWorker:
                 self._warn_recording()
             if self.live is not None:
                 self.live.close()
-            if self.api is not None:
-                self.api.close()
+            if self.api is not None and not self.api.close():
+                self._say(
+                    "gripd: exit: the API session's close was given up after "
+                    f"{self.api.close_s * 1000:.0f} ms (a client not reading, or a busy host); "
+                    "its clients see their links close"
+                )
             if not self._cycle_writer.close(0.0 if self._hurry else _CYCLE_WRITE_S):
                 self._say(
                     "gripd: exit: the last cycle's plot was not finished"

@@ -12,6 +12,7 @@ import json
 import mmap
 import os
 import resource
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +22,8 @@ import pytest
 
 from gripd.daemon import _hasten
 from gripd.loop import RealtimeReport, _lock_memory
+from gripd.recording import read_recording
+from tests.api_helpers import PASSWORDS, REPO, gripd_api, write_secrets
 from tests.daemon_helpers import nices
 
 #: a niced process with a second thread (the I/O process's are niced the same way)
@@ -207,3 +210,50 @@ def test_a_kernel_without_mcl_onfault_gets_the_plain_flags_reported() -> None:
     _lock_memory(rep, denied)
     assert denied.flags == [7]
     assert rep.as_dict()["mlockall"] == {"ok": False, "detail": "refused: Operation not permitted"}
+
+
+#: three viewer sessions taking the rig's telemetry, events and state; "ready" once each
+#: has had a reply (then the test stops this process: its sessions read nothing more)
+_VIEWERS = """
+import sys
+from gripd.api.client import Client, ClientOptions
+sessions = []
+for _ in range(3):
+    c = Client(ClientOptions(connect=(sys.argv[1],), user="viewer", password=sys.argv[2]))
+    c.open()
+    for stream in ("telemetry", "events", "state"):
+        c.subscribe(f"gripd/*/{stream}", lambda sample: None)
+    assert c.call(sys.argv[3], "status")["ok"]
+    sessions.append(c)
+print("ready", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_clients_that_stop_reading_do_not_hold_the_exit(tmp_path: Path) -> None:
+    # Zenoh's session close waits on each client's link: three stopped viewers held it
+    # 110-130 ms (docs/architecture.md, "Measured from outside").  The close is given up
+    # after ApiServer.close_s; the recording is whole and the exit clean all the same.
+    # With the close awaited, no line says it was given up.
+    secrets = write_secrets(tmp_path / "secrets")
+    with gripd_api(tmp_path / "rig", "stopper", secrets) as d:
+        viewers = subprocess.Popen(
+            [sys.executable, "-c", _VIEWERS, d.endpoint, PASSWORDS["viewer"], d.name],
+            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            assert viewers.stdout is not None and viewers.stdout.readline() == "ready\n"
+            viewers.send_signal(signal.SIGSTOP)
+            d.proc.send_signal(signal.SIGTERM)
+            out, err = d.proc.communicate(timeout=120)
+        finally:
+            viewers.kill()
+            viewers.wait(10)
+        assert d.proc.returncode == 0, err
+        assert "the API session's close was given up after 30 ms" in out, out + err
+        rec = read_recording(d.out / "recording.mcap")
+        assert not rec.truncated and len(rec.rows) > 0
+        stats = json.loads(d.stats.read_text())
+        assert stats["io_closed_cleanly"] is True
+        assert stats["driver"]["last_arm_voltage_v"] == 0.0
+        assert stats["driver"]["last_finger_voltage_v"] == 0.0

@@ -120,6 +120,12 @@ def _send(query: Any, key: str, reply: Reply) -> None:
 class ApiServer:
     """Serves state, telemetry, events and commands of one rig over Zenoh."""
 
+    #: how long the session's close may take (s).  Zenoh's waits on every client's link,
+    #: and three clients that read nothing (stopped, starved) held a daemon's exit
+    #: 110-130 ms longer; given up, the process exits and the kernel closes the links.
+    #: Six reading clients' links close in 5-10 ms.
+    close_s = 0.03
+
     def __init__(self, worker: Any, config: dict[str, Any]) -> None:
         self.worker = worker
         self.cfg = Config.model_validate(config)
@@ -202,10 +208,11 @@ class ApiServer:
         # last: a client that sees the rig alive finds everything declared
         self._token = s.liveliness().declare_token(k.alive)
 
-    def close(self) -> None:
-        """Undeclare the token (clients see the rig go), answer what is held, close."""
+    def close(self) -> bool:
+        """Undeclare the token (clients see the rig go), answer what is held, close the
+        session; False when that close was given up after :attr:`close_s`."""
         if self.session is None:
-            return
+            return True
         with contextlib.suppress(ValueError):
             self.worker.on_rows.remove(self._rows)
         with contextlib.suppress(ValueError):
@@ -223,7 +230,10 @@ class ApiServer:
         for t in self._threads:
             t.join(_JOIN_S)
         session, self.session = self.session, None
-        session.close()
+        closer = threading.Thread(target=session.close, name="gripd-api-close", daemon=True)
+        closer.start()
+        closer.join(self.close_s)
+        return not closer.is_alive()
 
     # ------------------------------------------------------------------ snapshots (main thread)
 
