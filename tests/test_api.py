@@ -87,17 +87,33 @@ def call(d: Daemon, verb: str, args: dict[str, Any] | None = None) -> dict[str, 
 
 
 def snapshot(d: Daemon) -> dict[str, Any]:
-    """What a test that shares ``d`` must leave as it found it."""
-    st_ = call(d, "status")
-    return {
-        "mode": st_["mode"],
-        "step": st_["step"],
-        "faults": st_["faults"],
-        "arm_reference_rad": st_["arm"]["reference_rad"],
-        "torque_reference_nm": st_["finger"]["reference_nm"],
-        "setpoints": st_["api"]["setpoints"],
-        "setpoints_refused": st_["api"]["setpoints_refused"],
-    }
+    """What a test that shares ``d`` must leave as it found it.
+
+    The status's mode follows the events, its references the last tick row the I/O
+    side has seen, and on a loaded host that row can predate an ``activate`` just
+    answered (a snapshot showed ``None`` where the next showed 0.0): two statuses in a
+    row that agree, with ticks taken between them.
+    """
+
+    def pick(st: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "mode": st["mode"],
+            "step": st["step"],
+            "faults": st["faults"],
+            "arm_reference_rad": st["arm"]["reference_rad"],
+            "torque_reference_nm": st["finger"]["reference_nm"],
+            "setpoints": st["api"]["setpoints"],
+            "setpoints_refused": st["api"]["setpoints_refused"],
+        }
+
+    def settled() -> dict[str, Any] | None:
+        first, second = call(d, "status"), call(d, "status")
+        if first["tick"] is None or second["tick"] is None or second["tick"] <= first["tick"]:
+            return None
+        return pick(second) if pick(first) == pick(second) else None
+
+    result: dict[str, Any] = wait_until(settled, f"two status replies of {d.name} that agree")
+    return result
 
 
 @contextmanager
