@@ -79,9 +79,9 @@ unit: venv
 # reason the suite cannot run into a failure: it is never skipped silently.
 # Every run is on the stepped clock (plant time): the same ticks on any host.  The
 # `gripd simulate` references are computed here first, on the host (a minute each in the VM).
-# The VM's time limit is a harness bound, not a verdict on speed: the stage took 2.8-2.9
-# min on this 2-vCPU host idle (pytest 106-108 s in the VM, two fresh clones), 7.2 min
-# beside a busy loop per CPU (pytest 298 s), 7.5-13 min at a host load of 8-30.
+# The VM's time limit is a harness bound, not a verdict on speed: the stage took 2.2-2.4
+# min on this 2-vCPU host idle (pytest 75-86 s in the VM, three fresh clones of 4b8eeb7
+# and a2ffb16, /work/ci-runs), 4.7-4.8 min beside a busy loop per CPU (pytest 197-212 s).
 HIL_OUT := build/hil-out
 HIL_PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --junitxml=$(HIL_OUT)/hil.xml tests/hil
 hil: venv
