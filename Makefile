@@ -81,7 +81,7 @@ unit: venv
 # `gripd simulate` references are computed here first, on the host (a minute each in the VM).
 # The VM's time limit is a harness bound, not a verdict on speed: the stage took 2.2-2.4
 # min on this 2-vCPU host idle (pytest 75-86 s in the VM, three fresh clones of 4b8eeb7
-# and a2ffb16, /work/ci-runs), 4.7-4.8 min beside a busy loop per CPU (pytest 197-212 s).
+# and a2ffb16), 4.7-4.8 min beside a busy loop per CPU (pytest 197-212 s).
 HIL_OUT := build/hil-out
 HIL_PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --junitxml=$(HIL_OUT)/hil.xml tests/hil
 hil: venv
