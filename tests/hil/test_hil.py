@@ -614,7 +614,13 @@ def test_emulator_killed_gripd_faults_on_the_third_tick_with_zero_commanded(
     # the first got its sensor frames and not the mark): no reading, no skipped tick
     assert rows["tick"][f] - rows["tick"][last_fresh] == 3, (last_fresh, f)
     assert rows["arm_voltage_v"][f] == 0.0 and rows["finger_voltage_v"][f] == 0.0
-    assert rows["arm_voltage_v"][last_fresh] > DRIVING_V
+    # killed while the loop drove the arm: active, over DRIVING_V at some tick before.
+    # Not at the last fresh tick itself: the kill comes when the sniffer has seen such a
+    # command, and a sniffer that opened after the first move's (a slow host) waits for a
+    # later move, whose volts may have fallen under DRIVING_V by the kill (0.007 V at
+    # tick 791 in one fresh clone's run, where others were killed at ticks 22-30)
+    assert rows["mode"][last_fresh] == int(Mode.ACTIVE)
+    assert np.any(rows["arm_voltage_v"][: last_fresh + 1] > DRIVING_V)
     timed_out = np.nonzero(rows["flags"] & _OVERRUN)[0]
     assert timed_out.size >= 2 and timed_out[0] >= last_fresh
     assert g["loop"]["step_timeouts"] == timed_out.size
@@ -631,7 +637,11 @@ def test_gripd_killed_the_boards_zero_their_outputs_on_their_backstop_watchdog(
     assert run.notes["trip_applied_mv"] == 0  # the trip's status frame: 0 mV applied
     trips = [t for t in e["watchdog_trips"] if t["board"] == "arm"]
     assert len(trips) == 1 and trips[0]["clock"] == "wall", trips
-    assert trips[0]["applied_mv_before"] > DRIVING_V * 1e3
+    # an output on when the watchdog tripped (539-1040 mV in five fresh clones' runs):
+    # gripd is killed once the sniffer has seen more than DRIVING_V applied, and a
+    # sniffer that opened after the first move's (a slow host) waits for a later move,
+    # which may have fallen under DRIVING_V by the kill (as in kill_emulator)
+    assert trips[0]["applied_mv_before"] != 0
     # never before the watchdog time on the emulator's own clock
     assert trips[0]["since_last_cmd_s"] >= KILL_WATCHDOG_S, trips
     assert e["applied"] == {"arm_v": 0.0, "finger_v": 0.0}
