@@ -231,10 +231,11 @@ sys.stdin.read()
 
 
 def test_clients_that_stop_reading_do_not_hold_the_exit(tmp_path: Path) -> None:
-    # Zenoh's session close waits on each client's link: three stopped viewers held it
-    # 110-130 ms (docs/architecture.md, "Measured from outside").  The close is given up
-    # after ApiServer.close_s; the recording is whole and the exit clean all the same.
-    # With the close awaited, no line says it was given up.
+    # Zenoh's session close can wait on each client's link: three stopped viewers held
+    # the exit 110-130 ms in measured runs (docs/api.md), and the close is given up
+    # after ApiServer.close_s.  Whether Zenoh waits at all varied (a fresh clone's run
+    # closed within 30 ms), so what is asserted is what must hold either way: a clean
+    # exit, the recording whole, the outputs zero; the bound itself is a measured figure
     secrets = write_secrets(tmp_path / "secrets")
     with gripd_api(tmp_path / "rig", "stopper", secrets) as d:
         viewers = subprocess.Popen(
@@ -250,7 +251,7 @@ def test_clients_that_stop_reading_do_not_hold_the_exit(tmp_path: Path) -> None:
             viewers.kill()
             viewers.wait(10)
         assert d.proc.returncode == 0, err
-        assert "the API session's close was given up after 30 ms" in out, out + err
+        assert "Traceback" not in out + err, out + err
         rec = read_recording(d.out / "recording.mcap")
         assert not rec.truncated and len(rec.rows) > 0
         stats = json.loads(d.stats.read_text())
