@@ -122,7 +122,7 @@ class _IoHandle:
         ``hurry`` (a signal stopped gripd): the worker does not wait for a cycle's plot.
         """
         if self.proc is not None:
-            _hasten(self.proc.pid, real_time=hurry)
+            _renice(self.proc.pid, os.getpriority(os.PRIO_PROCESS, 0))
         # after every event still waiting for room in the ring: the worker stops at it
         stop = json.dumps(
             {"seq": -1, "t_s": 0.0, "kind": "internal", "name": "shutdown", "hurry": hurry}
@@ -217,24 +217,14 @@ def _exited(proc: subprocess.Popen[bytes], keep: Callable[[], bool]) -> bool:
             os.close(fd)
 
 
-def _hasten(pid: int, real_time: bool) -> None:
-    """Every thread of process ``pid`` (the I/O process) to the control process's standing
-    for its drain and close; Linux keeps a policy and a nice per thread.
+def _renice(pid: int, nice: int) -> None:
+    """Every thread of process ``pid`` to ``nice`` (Linux keeps a nice per thread).
 
     The I/O process runs at ``IoSpec.nice`` beside the loop; once the loop has stopped
-    nothing is left to yield to.  Its own nice back (at nice 10 its exit waited for a busy
-    host's CPU): lowering a nice needs CAP_SYS_NICE or RLIMIT_NICE (gripd.service:
-    LimitNICE=20).  ``real_time`` (a signal's stop, which systemd and the exit budget
-    wait for) and the control thread at SCHED_FIFO: each thread at SCHED_FIFO priority
-    1 as well, above every ordinary process and below every real-time one: at nice 0
-    the close and the exit of its ~20 threads (Zenoh's among them) each queued for a
-    CPU behind a loaded host's work (docs/architecture.md, "Measured from outside").
-    Not for other stops: a cycle's plot (seconds of drawing) must not hold a CPU
-    against the host.  What the control thread could select is enough (RLIMIT_RTPRIO:
-    gripd.service's LimitRTPRIO); refused, the nice stands.
+    nothing is left to yield to, and at nice 10 its exit waited for a busy host's CPU.
+    Lowering a nice needs CAP_SYS_NICE or RLIMIT_NICE (gripd.service: LimitNICE=20);
+    without either, nothing changes.
     """
-    nice = os.getpriority(os.PRIO_PROCESS, 0)
-    fifo = real_time and os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
     try:
         tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
@@ -242,9 +232,6 @@ def _hasten(pid: int, real_time: bool) -> None:
     for tid in tids:
         with contextlib.suppress(OSError, ValueError):
             os.setpriority(os.PRIO_PROCESS, int(tid), nice)
-        if fifo:
-            with contextlib.suppress(OSError, ValueError):
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(1))
 
 
 #: loop stop reasons that are the I/O side's failure: exit 1 (systemd restarts gripd)

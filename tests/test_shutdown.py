@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from gripd.daemon import _hasten
+from gripd.daemon import _renice
 from gripd.loop import RealtimeReport, _lock_memory
 from gripd.recording import read_recording
 from tests.api_helpers import PASSWORDS, REPO, gripd_api, write_secrets
@@ -48,57 +48,11 @@ def test_the_io_process_is_reniced_on_every_thread() -> None:
         assert child.stdout is not None and child.stdout.readline() == "ready\n"
         before = nices(child.pid)
         assert len(before) >= 2 and set(before) == {os.nice(0) + 10}
-        _hasten(child.pid, real_time=False)
+        _renice(child.pid, os.nice(0))
         assert set(nices(child.pid)) == {os.nice(0)}
-        # not a signal's stop: no real-time policy, whatever the caller's
-        assert {os.sched_getscheduler(t) for t in _threads(child.pid)} == {os.SCHED_OTHER}
     finally:
         child.kill()
         child.wait(10)
-
-
-#: a control thread at SCHED_FIFO hastens a niced process with two threads for a
-#: signal's stop, then for another stop; prints each thread's policy and priority
-_HASTEN = f"""
-import json, os, subprocess, sys
-from gripd.daemon import _hasten
-children = {{}}
-for real_time in (True, False):  # started before the real-time set-up, as gripd's I/O process
-    children[real_time] = subprocess.Popen([sys.executable, "-c", {_NICED!r}],
-                                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    assert children[real_time].stdout.readline() == "ready\\n"
-os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-out = {{}}
-for real_time, child in children.items():
-    _hasten(child.pid, real_time=real_time)
-    tids = os.listdir(f"/proc/{{child.pid}}/task")
-    out[str(real_time)] = [[os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority]
-                           for t in tids]
-    child.kill()
-    child.wait(10)
-print(json.dumps(out))
-"""
-
-
-@pytest.mark.skipif(
-    os.geteuid() != 0 and resource.getrlimit(resource.RLIMIT_RTPRIO)[0] < 10,
-    reason="SCHED_FIFO needs CAP_SYS_NICE or RLIMIT_RTPRIO (gripd.service: LimitRTPRIO=90)",
-)
-def test_a_signals_stop_runs_the_io_process_at_real_time_priority_1() -> None:
-    # every thread (Zenoh's among them) at SCHED_FIFO 1 for a signal's stop, so its
-    # close and exit do not queue behind a loaded host's ordinary processes; for any
-    # other stop (a cycle's plot may follow) the nice only
-    run = subprocess.run(
-        [sys.executable, "-c", _HASTEN], capture_output=True, text=True, timeout=60, check=False
-    )
-    assert run.returncode == 0, run.stderr
-    got = json.loads(run.stdout)
-    assert len(got["True"]) >= 2 and got["True"] == [[os.SCHED_FIFO, 1]] * len(got["True"])
-    assert got["False"] == [[os.SCHED_OTHER, 0]] * len(got["False"])
-
-
-def _threads(pid: int) -> list[int]:
-    return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
 
 
 #: a process that maps, before the real-time set-up, a reserve it never touches (as
