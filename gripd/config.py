@@ -208,6 +208,10 @@ class LoopConfig(_Section):
     step_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     #: busy-wait this long before each deadline instead of sleeping through it
     spin_s: Annotated[float, Field(ge=0, le=0.01)] = 0.0002
+    #: wall clock: tick a twin of the supervisor on its own simulated plant in that spin,
+    #: when at least half of it is left, so the tick's code is in the CPU's caches when
+    #: the deadline comes (gripd.rehearsal; its outputs go nowhere)
+    rehearse: bool = True
     #: SCHED_FIFO priority of the control thread; 0 keeps SCHED_OTHER
     priority: Annotated[int, Field(ge=0, le=99)] = 80
     cpu: Annotated[int, Field(ge=0, le=1023)] | None = None

@@ -46,6 +46,7 @@ from gripd.io_worker import IoSpec, IoWorker, io_nice
 from gripd.ipc import Channels, EventWriter, Layout, SharedChannels, ShmCommandQueue, Wakeup
 from gripd.loop import ControlLoop, RealtimeReport, realtime_setup
 from gripd.notify import SdNotifier, ticks_between_pings
+from gripd.rehearsal import rehearsal_for
 from gripd.ring import TickRing
 from gripd.supervisor import Mode, Supervisor, SupervisorEvent
 
@@ -360,7 +361,7 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
             commands=ShmCommandQueue(io.channels, poke),
             on_event=event,
         )
-        loop = ControlLoop(sup, cfg.loop, cfg.wall_period_s)
+        loop = ControlLoop(sup, cfg.loop, cfg.wall_period_s, rehearse=rehearsal_for(cfg))
         _install_signals(loop, sup)
         health, watch = _add_hooks(loop, sup, sd, io, opts, cfg)
         rt = realtime_setup(cfg.loop)

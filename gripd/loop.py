@@ -235,6 +235,10 @@ def _thread_faults() -> tuple[int, int]:
     return use.ru_minflt, use.ru_majflt
 
 
+#: the most ticks skipped without a rehearsal after late ones (~2 s at 2 ms)
+MAX_REHEARSAL_BACKOFF = 1024
+
+
 class ControlLoop:
     """Runs ``supervisor.tick`` every period until ``stop()`` or a tick limit."""
 
@@ -247,6 +251,7 @@ class ControlLoop:
         virtual: bool = False,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
+        rehearse: Callable[[], object] | None = None,
     ) -> None:
         self.sup = supervisor
         self.period_s = wall_period_s
@@ -279,6 +284,20 @@ class ControlLoop:
         self.stop_reason: str | None = None
         #: (every_n_ticks, callback) run on the control thread; callbacks must not block
         self.hooks: list[tuple[int, Callable[[int], object]]] = []
+        #: wall clock: called in the spin before each deadline when at least half of the
+        #: spin is left and no late one is being backed off from (gripd.rehearsal)
+        self.rehearse = rehearse
+        #: rehearsals run, skipped (less than half the spin left, or backing off after a
+        #: late one), ended after the deadline
+        self.rehearsals = 0
+        self.rehearsals_skipped = 0
+        self.rehearsals_late = 0
+        #: after a late rehearsal the next ``_backoff`` ticks have none; it doubles with
+        #: each late one in a row (a host too slow for them: one late tick in 2 s at most)
+        self._backoff = 0
+        self._skip_left = 0
+        #: why the rehearsals ended (an exception inside one), None while they run
+        self.rehearsal_error: str | None = None
 
     def stop(self, reason: str = "signal") -> None:
         """Ask the loop to end after the current tick (safe from a signal handler)."""
@@ -310,6 +329,13 @@ class ControlLoop:
             "wake_latency": self.wake.summary(),
             "compute": self.compute.summary(),
             "late_by_a_period": self.wake.count_above(self.period_s),
+            "rehearsal": {
+                "on": self.rehearse is not None or self.rehearsal_error is not None,
+                "ran": self.rehearsals,
+                "skipped": self.rehearsals_skipped,
+                "late": self.rehearsals_late,
+                "error": self.rehearsal_error,
+            },
         }
 
     def run(
@@ -377,6 +403,7 @@ class ControlLoop:
         window_add = self.window.add
         compute_add = self.compute.add
         hooks = self.hooks
+        half_spin = spin / 2
         tick = 0
         ran = 0
         deadline = clock() + period
@@ -384,6 +411,14 @@ class ControlLoop:
             if lead > 0.0:
                 _wait_until(deadline - lead, spin, clock, sleep)
                 driver.sync(tick)
+            if self.rehearse is not None:
+                _wait_until(deadline - spin, 0.0, clock, sleep)
+                if self._skip_left == 0 and deadline - clock() >= half_spin:
+                    self._rehearse(deadline)
+                else:
+                    self.rehearsals_skipped += 1
+                    if self._skip_left:
+                        self._skip_left -= 1
             _wait_until(deadline, spin, clock, sleep)
             now = clock()
             late = now - deadline
@@ -409,6 +444,24 @@ class ControlLoop:
                 break
             tick += 1
             deadline += period
+
+    def _rehearse(self, deadline: float) -> None:
+        rehearse = self.rehearse
+        assert rehearse is not None
+        try:
+            rehearse()
+        except Exception as exc:  # the twin's, never the rig's: the loop goes on without it
+            self.rehearse = None
+            self.rehearsal_error = f"{type(exc).__name__}: {exc}"
+            self.sup.emit("info", "rehearsal_ended", self.rehearsal_error)
+            return
+        self.rehearsals += 1
+        if self.clock() > deadline:
+            self.rehearsals_late += 1
+            self._backoff = min(2 * self._backoff or 1, MAX_REHEARSAL_BACKOFF)
+            self._skip_left = self._backoff
+        else:
+            self._backoff = 0
 
     def _run_stepped(
         self, max_ticks: int | None, until: Callable[[Supervisor], bool] | None

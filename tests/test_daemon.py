@@ -57,6 +57,11 @@ def test_ready_watchdog_and_sigterm_zeroes_first_and_exits_0(tmp_path: Path) -> 
     assert np.all(np.diff(rows["tick"]) >= 1)
     assert len(rows) == stats["loop"]["ticks"] + 1  # + the shutdown tick
     assert stats["loop"]["overruns"] == int(np.sum(np.diff(rows["tick"]) - 1))
+    # the rehearsal (gripd.rehearsal) was on: each tick had one, or skipped it for lack of
+    # spin left (how many of each depends on the host; that they add up does not)
+    rehearsal = stats["loop"]["rehearsal"]
+    assert rehearsal["on"] and rehearsal["error"] is None
+    assert rehearsal["ran"] + rehearsal["skipped"] == stats["loop"]["ticks"]
 
 
 def test_stale_sensor_faults_within_three_ticks_with_outputs_zero(tmp_path: Path) -> None:

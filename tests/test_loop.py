@@ -26,9 +26,10 @@ from gripd.drivers.base import Command, Driver, Measurement
 from gripd.drivers.sim import SimDriver
 from gripd.drivers.socketcan import SocketCanDriver
 from gripd.loop import ControlLoop
+from gripd.rehearsal import CHECK_EVERY, Rehearsal, rehearsal_for
 from gripd.ring import Flags
 from gripd.sim.emulator import CanLink, Emulator
-from gripd.simulate import supervise
+from gripd.simulate import start_cycle, supervise
 from gripd.supervisor import Mode, Supervisor
 from tests.wire_helpers import PAPER_YAML, FakeClock, can_overrides, load_cfg, unique_channel
 
@@ -176,6 +177,159 @@ def test_three_lost_answers_in_a_row_fault_on_the_third_with_or_without_a_stall(
         f = int(np.argmax((rows["flags"] & _FAULT) != 0))
         assert f == 22, (oversleep, rows["tick"][18:24], rows["flags"][18:24])
         assert sup.faults.active == ["arm_stale"]
+
+
+# --------------------------------------------------------------------------- rehearsal
+
+
+def cycle_on_sim(host: Host, ticks: int, rehearse: Any) -> tuple[ControlLoop, Supervisor]:
+    """The paper's cycle on the sim driver, on the wall clock of ``host``."""
+    cfg = load_cfg()
+    sup, _ring, _events = supervise(cfg, SimDriver(cfg), ticks + 64)
+    loop = ControlLoop(
+        sup, cfg.loop, cfg.wall_period_s, clock=host.clock, sleep=host.sleep, rehearse=rehearse
+    )
+    started = [False]
+
+    def cycle(_tick: int) -> None:  # as the daemon's --cycle: once the sensors are verified
+        if not started[0] and sup.mode is Mode.INACTIVE:
+            started[0] = True
+            start_cycle(sup)
+
+    loop.every(1, cycle)
+    sup.driver.open()
+    loop.run(max_ticks=ticks)
+    return loop, sup
+
+
+#: the rows' fields the loop's own timing writes (the rest is what the rig did)
+_TIMING = ("wake_latency_s", "compute_s")
+
+
+def test_the_rehearsal_runs_in_the_spin_of_every_tick_and_changes_nothing_the_rig_does() -> None:
+    cfg = load_cfg()
+    twin = Rehearsal(cfg)
+    host = Host()
+    called_at: list[float] = []
+
+    def rehearse() -> None:
+        called_at.append(host.clock.t_s)
+        twin()
+
+    ticks = 1500  # 3 s: the twin verifies its sensors, activates and starts its grasp
+    loop, sup = cycle_on_sim(host, ticks, rehearse)
+    _loop, plain = cycle_on_sim(Host(), ticks, None)
+    rows, plain_rows = rows_of(sup), rows_of(plain)
+    for name in rows.dtype.names or ():
+        if name not in _TIMING:
+            assert np.array_equal(rows[name], plain_rows[name]), name
+    assert sup.sequence is not None and plain.sequence is not None
+    assert sup.sequence.step is plain.sequence.step and not sup.sequence.finished
+    stats = loop.stats()["rehearsal"]
+    assert stats == {"on": True, "ran": ticks, "skipped": 0, "late": 0, "error": None}
+    # one rehearsal a period, each at the start of the spin (spin_s before the deadline)
+    gaps = np.diff(called_at)
+    assert np.allclose(gaps, PERIOD_S, atol=1e-5), (gaps.min(), gaps.max())
+    spin = cfg.loop.spin_s
+    first_deadline = 10.0 + PERIOD_S  # Host's clock starts at 10 s
+    assert called_at[0] == pytest.approx(first_deadline - spin, abs=1e-5)
+    # the twin is a rig of its own, running the cycle: never the real one's objects
+    assert twin.tick_index == ticks and twin.sup.active
+    assert twin.sup.sequence is not None and not twin.sup.sequence.finished
+    assert twin.sup.driver is not sup.driver and twin.sup.ring is not sup.ring
+
+
+def test_a_rehearsal_is_skipped_when_less_than_half_the_spin_is_left() -> None:
+    """Sleep call 6 (tick 5's, one per tick) wakes 160 µs late: 40 µs before the deadline,
+    less than half the 200 µs spin; tick 5 runs without its rehearsal, and on time."""
+    host = Host(oversleep_s={6: 160e-6})
+    calls = [0]
+    loop, sup = cycle_on_sim(host, 20, lambda: calls.__setitem__(0, calls[0] + 1))
+    r = loop.stats()["rehearsal"]
+    assert r == {"on": True, "ran": 19, "skipped": 1, "late": 0, "error": None}
+    assert calls[0] == 19 and loop.overruns == 0
+    assert list(rows_of(sup)["tick"]) == list(range(20))
+    assert np.all(rows_of(sup)["wake_latency_s"] < 1e-5)
+
+
+def test_late_rehearsals_back_off_and_an_on_time_one_ends_the_back_off() -> None:
+    """Each rehearsal takes 300 µs of a 200 µs spin (a host too slow for them): each is
+    late, and the next 1, 2, 4, ... ticks have none; once they fit again, every tick."""
+    host = Host()
+    ticks_done = [0]
+    ran_at: list[int] = []
+
+    def rehearse() -> None:
+        ran_at.append(ticks_done[0])
+        if ticks_done[0] < 100:
+            host.clock.advance(300e-6)
+
+    cfg = load_cfg()
+    sup, _ring, _events = supervise(cfg, SimDriver(cfg), 300)
+    loop = ControlLoop(
+        sup, cfg.loop, cfg.wall_period_s, clock=host.clock, sleep=host.sleep, rehearse=rehearse
+    )
+    loop.every(1, lambda k: ticks_done.__setitem__(0, k + 1))
+    sup.driver.open()
+    loop.run(max_ticks=200)
+    # late at 0 (skip 1), 2 (skip 2), 5 (4), 10 (8), 19 (16), 36 (32), 69 (64); at 134 it
+    # fits, and so does every one after
+    assert ran_at == [0, 2, 5, 10, 19, 36, 69, *range(134, 200)]
+    r = loop.stats()["rehearsal"]
+    assert (r["ran"], r["late"], r["skipped"]) == (7 + 66, 7, 200 - 7 - 66)
+    # the ticks after the late ones started late; the others on time
+    late = rows_of(sup)["wake_latency_s"] > 50e-6
+    assert list(np.nonzero(late)[0]) == [0, 2, 5, 10, 19, 36, 69]
+
+
+def test_a_rehearsal_that_raises_ends_the_rehearsals_not_the_loop() -> None:
+    calls = [0]
+
+    def rehearse() -> None:
+        calls[0] += 1
+        if calls[0] == 3:
+            raise RuntimeError("the twin broke")
+
+    loop, sup = cycle_on_sim(Host(), 30, rehearse)
+    assert list(rows_of(sup)["tick"]) == list(range(30)) and calls[0] == 3
+    r = loop.stats()["rehearsal"]
+    assert r == {
+        "on": True,
+        "ran": 2,
+        "skipped": 0,
+        "late": 0,
+        "error": "RuntimeError: the twin broke",
+    }
+    assert [e["detail"] for e in sup.events if e["name"] == "rehearsal_ended"] == [
+        "RuntimeError: the twin broke"
+    ]
+    assert sup.faults.active == []
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        # the rig's own fault knobs are not the twin's: it never stalls or raises
+        ("driver.faults.stall_after_s=0.01", "driver.faults.crash_after_s=0.02"),
+        # a board driver's config: the twin is still a simulated rig
+        (*can_overrides("gripd-twin"),),
+    ],
+    ids=["sim-with-faults", "can"],
+)
+def test_the_twin_keeps_running_grasp_cycles_on_a_plant_of_its_own(
+    overrides: tuple[str, ...],
+) -> None:
+    cfg = load_cfg(*overrides)
+    twin = Rehearsal(cfg)
+    assert isinstance(twin.sup.driver, SimDriver)
+    cycle_ticks = round(cfg.sequence.end_s / cfg.rig.period_s)
+    for _ in range(cycle_ticks * 2 + 2 * CHECK_EVERY):
+        twin()
+    assert twin.restarts >= 2  # a cycle ended and the next began
+    assert twin.sup.active and twin.sup.sequence is not None
+    assert not twin.sup.sequence.finished
+    assert rehearsal_for(load_cfg(*overrides, "loop.rehearse=false")) is None
+    assert rehearsal_for(load_cfg(*overrides, "loop.clock=stepped")) is None
 
 
 # --------------------------------------------------------------------------- stepped clock

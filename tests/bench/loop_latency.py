@@ -12,9 +12,10 @@ would otherwise delay cyclictest and flatter the comparison.
 It prints both wake-up latency distributions, their p99 ratio (goal <= 1.5),
 the ticks late by a whole period (goal: no more than cyclictest), and the
 per-tick compute time (goal p99 <= 50 µs, issue 12).  The SCHED_FIFO run is repeated with
-the live Foxglove view on and a Foxglove WebSocket client (tests.bench.live_client,
+the rehearsal off (``loop.rehearse: false``, gripd.rehearsal: no twin tick in the spin)
+and with the live Foxglove view on and a Foxglove WebSocket client (tests.bench.live_client,
 its own process) subscribed to every channel, each against its own same-run
-cyclictest, so the two sit side by side.  A last run puts the I/O worker
+cyclictest, so they sit side by side.  A last run puts the I/O worker
 (recorder) in a thread of the control process instead of its own process, to
 show what the GIL does to the loop.
 
@@ -152,6 +153,13 @@ def report(label: str, r: dict[str, Any]) -> dict[str, Any]:
         f"  gripd compute per tick: p50 {comp['p50_us']:.0f} µs, p99 {comp['p99_us']:.0f} µs, "
         f"p99.9 {comp['p99_9_us']:.0f} µs, max {comp['max_us']:.0f} µs (goal p99 <= 50 µs)"
     )
+    reh = g.get("rehearsal") or {}
+    if reh.get("on"):
+        print(
+            f"  rehearsals (gripd.rehearsal): {reh['ran']} ran, {reh['skipped']} skipped "
+            f"(less than half the spin left), {reh['late']} ended after the deadline"
+            + (f", ended by {reh['error']}" if reh["error"] else "")
+        )
     if "run_thread_minor_faults" in g:
         print(
             f"  gripd control thread's page faults in the loop: minor "
@@ -201,7 +209,11 @@ def main(argv: list[str] | None = None) -> int:
         "SCHED_FIFO 80, I/O in its own process, live Foxglove view on, a client subscribed",
         side_by_side(args.duration, 80, live=True),
     )
-    out += [off, on]
+    plain = report(
+        "SCHED_FIFO 80, I/O in its own process, no rehearsal (loop.rehearse false)",
+        side_by_side(args.duration, 80, extra=("--set", "loop.rehearse=false")),
+    )
+    out += [off, plain, on]
     print("\nlive view off vs on (SCHED_FIFO 80), each against its own cyclictest:")
     for name, r in (("off", off), ("on", on)):
         w = r["gripd_loop"]["wake_latency"]
