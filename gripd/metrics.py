@@ -17,12 +17,21 @@ TORQUE_SETTLE_S = 0.5
 #: during the move to the object less this much at either end (s)
 CHATTER_AVERAGE_S = 0.05
 CHATTER_MARGIN_S = 0.5
+#: the final step of a cycle that ran to its end
+_DONE = Step.DONE.name.lower()
 
 
 def _first(events: Sequence[dict[str, Any]], name: str) -> float | None:
     for ev in events:
         if ev.get("kind") == "step" and ev.get("name") == name:
             return float(ev["t_s"])
+    return None
+
+
+def _last_step(events: Sequence[dict[str, Any]]) -> str | None:
+    for ev in reversed(events):
+        if ev.get("kind") == "step":
+            return str(ev.get("name"))
     return None
 
 
@@ -87,8 +96,9 @@ def grasp_metrics(
     out["torque_overshoot_nm"] = over
     out["torque_overshoot_rel"] = over / abs(grasp_torque_nm) if grasp_torque_nm else math.nan
     out.update(_chatter(rows, events, period_s))
-    steps = rows["step"]
-    out["completed"] = bool(steps.size and steps[-1] == int(Step.DONE))
+    # from the events, not the last row: the daemon's I/O side finishes a cycle on its
+    # final step's event, which can come before that tick's row (completed was False there)
+    out["completed"] = _last_step(events) == _DONE
     out["outcome"] = outcome(events)
     out["events"] = [
         {"name": ev["name"], "t_s": ev["t_s"], "detail": ev.get("detail", "")}

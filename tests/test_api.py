@@ -747,5 +747,7 @@ def test_full_paper_cycle_by_gripctl_activate_and_grasp_wait(cycle: Cycle) -> No
     summary = json.loads(path.read_text())
     assert summary["impact_time_s"] is not None, summary
     assert summary["outcome"] == "held", summary
+    # from the events: the I/O side may finish the cycle before the DONE tick's row
+    assert summary["completed"] is True, summary
     assert math.isfinite(summary["torque_rms_error_rel"]), summary
     print(f"paper cycle by `gripctl grasp --wait`: {cycle.grasp_s:.1f} s")
