@@ -46,6 +46,11 @@ class Rehearsal:
         self.tick_index = 0
         #: grasp cycles the twin has started (faults it cleared count as a restart too)
         self.restarts = 0
+        # before the loop: its sensors verified and its first cycle started, so that the
+        # loop's rehearsals do not allocate that cycle's objects
+        while self.sup.mode is Mode.UNCONFIGURED and self.tick_index < CHECK_EVERY:
+            self()
+        self._keep_cycling()
 
     def __call__(self) -> None:
         sup = self.sup

@@ -209,6 +209,8 @@ _TIMING = ("wake_latency_s", "compute_s")
 def test_the_rehearsal_runs_in_the_spin_of_every_tick_and_changes_nothing_the_rig_does() -> None:
     cfg = load_cfg()
     twin = Rehearsal(cfg)
+    primed = twin.tick_index  # ticked before the loop: its sensors verified, a grasp begun
+    assert twin.sup.active and twin.sup.sequence is not None and twin.restarts == 1
     host = Host()
     called_at: list[float] = []
 
@@ -216,7 +218,7 @@ def test_the_rehearsal_runs_in_the_spin_of_every_tick_and_changes_nothing_the_ri
         called_at.append(host.clock.t_s)
         twin()
 
-    ticks = 1500  # 3 s: the twin verifies its sensors, activates and starts its grasp
+    ticks = 1500  # 3 s: the rig verifies its sensors, activates and starts its grasp
     loop, sup = cycle_on_sim(host, ticks, rehearse)
     _loop, plain = cycle_on_sim(Host(), ticks, None)
     rows, plain_rows = rows_of(sup), rows_of(plain)
@@ -234,7 +236,7 @@ def test_the_rehearsal_runs_in_the_spin_of_every_tick_and_changes_nothing_the_ri
     first_deadline = 10.0 + PERIOD_S  # Host's clock starts at 10 s
     assert called_at[0] == pytest.approx(first_deadline - spin, abs=1e-5)
     # the twin is a rig of its own, running the cycle: never the real one's objects
-    assert twin.tick_index == ticks and twin.sup.active
+    assert twin.tick_index == primed + ticks and twin.sup.active
     assert twin.sup.sequence is not None and not twin.sup.sequence.finished
     assert twin.sup.driver is not sup.driver and twin.sup.ring is not sup.ring
 
