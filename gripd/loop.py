@@ -47,6 +47,8 @@ from gripd.supervisor import Supervisor
 _BIN_S = 1e-6
 #: the stepped clock's wait for TICK_DONE looks at stop() this often (s)
 STOP_POLL_S = 0.05
+#: virtual time: at most this many ticks back to back between two looks at stop()
+_VIRTUAL_RUN = 256
 
 
 class LatencyHistogram:
@@ -349,7 +351,11 @@ class ControlLoop:
         ``start_tick`` (virtual time only) may be negative: ticks before 0 run at t < 0.
         """
         if self.gc_freeze:
-            gc.collect()
+            if not self.virtual:
+                # the real-time loop starts from a settled heap; in virtual time there is
+                # no deadline for a collection to delay, and one costs ~15 ms (the largest
+                # share of a batch trial's set-up and metrics)
+                gc.collect()
             gc.freeze()
             gc.disable()
         t0 = self.clock()
@@ -380,8 +386,22 @@ class ControlLoop:
         hooks = self.hooks
         ran = 0
         while not self._stop and (max_ticks is None or ran < max_ticks):
-            sup.tick(start_tick + ran)
-            ran += 1
+            # in runs of ticks inside the (compiled) supervisor, up to the next hook's
+            # tick and at most _VIRTUAL_RUN (a stop is seen within it); one at a time
+            # while ``until`` is tested after each
+            n = 1 if until is not None else _VIRTUAL_RUN
+            if max_ticks is not None and max_ticks - ran < n:
+                n = max_ticks - ran
+            for every, _ in hooks:
+                due = every - ran % every
+                if due < n:
+                    n = due
+            try:
+                sup.run_ticks(start_tick + ran, n)
+            except BaseException:
+                self.ticks_run = sup.tick_index - start_tick  # those before the one that raised
+                raise
+            ran += n
             self.ticks_run = ran
             for every, fn in hooks:
                 if ran % every == 0:

@@ -290,6 +290,15 @@ class Supervisor:
                 overrun,
             )
 
+    def run_ticks(self, first_tick: int, n: int) -> None:
+        """Ticks ``first_tick`` .. ``first_tick + n - 1`` back to back (virtual time).
+
+        Compiled, the loop runs in C: ``tick`` from a Python loop costs its call (the
+        arguments parsed, the defaults filled in) on every tick.
+        """
+        for k in range(first_tick, first_tick + n):
+            self.tick(k)
+
     def _take_commands(self) -> None:
         """Stage 1: a few requests from the queue, each applied now."""
         self._in_tick = True

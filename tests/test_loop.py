@@ -472,3 +472,39 @@ def test_stepped_on_the_wire_waits_for_tick_done_and_reads_every_answer() -> Non
     # and the SYNC of the tick that follows (a daemon's shutdown tick), answered in full
     assert h["marks"] == {"received": 201, "stale": 0} and h["rx"]["late"] == 0
     assert emu.rig.ticks == 200 and emu.marks_sent == 201
+
+
+def test_virtual_time_runs_hooks_until_and_a_failing_tick_as_tick_by_tick() -> None:
+    """Virtual time ticks in runs inside the supervisor (``run_ticks``): the hooks still
+    see every multiple of their period, ``until`` the tick it became true on, a stop the
+    end of the run it came in, and a tick that raises leaves ``ticks_run`` at the ones
+    before it."""
+    cfg = load_cfg(base=PAPER_YAML)
+    driver = SimDriver(cfg)
+    driver.open()
+    sup, ring, _events = supervise(cfg, driver, 2000)
+    loop = ControlLoop(sup, cfg.loop, cfg.rig.period_s, virtual=True)
+    seen: dict[int, list[int]] = {7: [], 300: []}
+    for every, calls in seen.items():
+        loop.every(every, lambda k, calls=calls: calls.append(k) or None)
+    loop.run(max_ticks=700, start_tick=-10)
+    assert loop.ticks_run == 700 and sup.tick_index == 689
+    assert seen[7] == list(range(7, 701, 7)) and seen[300] == [300, 600]
+    assert list(rows_of(sup)["tick"]) == list(range(-10, 690))
+
+    loop.hooks.clear()
+    loop.run(max_ticks=50, until=lambda s: s.tick_index == 700, start_tick=690)
+    assert loop.ticks_run == 11 and sup.tick_index == 700
+
+    loop.every(100, lambda k: loop.stop("test"))
+    loop.run(max_ticks=1000, start_tick=701)
+    assert loop.ticks_run == 100 and loop.stop_reason == "test"
+
+    # the simulated crash: read raises on the tick whose plant time reaches 2.1 s
+    driver.faults.crash_after_s = 2.1
+    loop2 = ControlLoop(sup, cfg.loop, cfg.rig.period_s, virtual=True)
+    written = ring.written()
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        loop2.run(max_ticks=500, start_tick=801)
+    ran = ring.written() - written
+    assert 0 < ran < 500 and loop2.ticks_run == ran and sup.tick_index == 801 + ran
