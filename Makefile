@@ -28,7 +28,7 @@ $(STAMP): pyproject.toml
 # install above is pure Python; this one compiles without build isolation, because
 # mypyc type-checks the sources and needs the venv's numpy, pydantic and stubs.  No
 # compiler (or a module mypyc refuses): a warning, and gripd runs pure Python.
-KERNEL_SRCS := setup.py gripd/control/*.py gripd/safety.py gripd/supervisor.py gripd/ring.py sim/rig.py drivers/base.py drivers/sim.py
+KERNEL_SRCS := setup.py gripd/control/*.py gripd/safety.py gripd/supervisor.py gripd/ring.py sim/rig.py drivers/base.py drivers/calibration.py drivers/sim.py
 KERNELS := build/.kernels
 $(KERNELS): $(STAMP) $(KERNEL_SRCS)
 	@echo "compiling the control thread's modules (mypyc; log: build/kernels.log)"

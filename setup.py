@@ -32,6 +32,7 @@ COMPILED = (
     ("ring.py", "gripd/ring.py"),
     ("sim/rig.py", "sim/rig.py"),
     ("drivers/base.py", "drivers/base.py"),
+    ("drivers/calibration.py", "drivers/calibration.py"),
     ("drivers/sim.py", "drivers/sim.py"),
 )
 

@@ -28,6 +28,14 @@ _STATUS_FAULTS = (
 )
 
 
+def _finite(x: float) -> bool:
+    """``math.isfinite``, in arithmetic: x - x is 0.0 for every finite x, NaN for ±inf and NaN.
+
+    Compiled, ``math.isfinite`` is a call through the math module with a boxed float.
+    """
+    return x - x == 0.0
+
+
 class SafetyMonitor:
     """Checks one measurement per tick; ``check`` returns (code, message) or None."""
 
@@ -61,7 +69,7 @@ class SafetyMonitor:
         if m.arm_fresh:
             self.arm_stale = 0
             pos = m.arm_position_rad
-            if not math.isfinite(pos):
+            if not _finite(pos):
                 return "arm_implausible", f"arm position is {pos}"
             last = self._last_pos
             if last == last:  # not NaN
@@ -88,7 +96,7 @@ class SafetyMonitor:
                 return "arm_stale", f"no fresh encoder reading for {self.arm_stale} ticks"
         if m.finger_fresh:
             self.finger_stale = 0
-            if not math.isfinite(m.finger_torque_nm):
+            if not _finite(m.finger_torque_nm):
                 return "finger_implausible", f"finger torque is {m.finger_torque_nm}"
         else:
             self.finger_stale += 1
@@ -120,9 +128,9 @@ class SafetyMonitor:
         if code not in SENSOR_FAULTS:
             return False
         if code in ("arm_stale", "arm_implausible"):
-            return not m.arm_fresh or not math.isfinite(m.arm_position_rad)
+            return not m.arm_fresh or not _finite(m.arm_position_rad)
         if code in ("finger_stale", "finger_implausible"):
-            return not m.finger_fresh or not math.isfinite(m.finger_torque_nm)
+            return not m.finger_fresh or not _finite(m.finger_torque_nm)
         for bit, c, _ in _STATUS_FAULTS:
             if c == code:
                 return bool(m.status & bit)

@@ -108,7 +108,6 @@ class Supervisor:
         self.period_s = cfg.rig.period_s
         self.core = ControlCore(cfg)
         self.safety = SafetyMonitor(cfg)
-        self._check = self.safety.check
         self._predict_missed = cfg.controller.arm_missed_reading == "predict"
         self._deadman_s = cfg.safety.deadman_s
         #: verb -> (handler, its arguments' check or None when it checks them itself, quiet)
@@ -335,9 +334,9 @@ class Supervisor:
             self.emit(
                 "info", "late_reading", data={"age_ticks": age, "arm_rad": m.arm_position_rad}
             )
-            problem = self._check(m, tick_index - age)
+            problem = self.safety.check(m, tick_index - age)
         else:
-            problem = self._check(m, tick_index)
+            problem = self.safety.check(m, tick_index)
         theta = m.arm_position_rad
         #: whether theta is this tick's reading (the arm loop's observer trusts only those)
         self.theta_measured = m.arm_fresh and age <= 0

@@ -240,7 +240,8 @@ class SimRig:
         self._noise_v = s.bridge.noise_v
         self._offset_v = s.bridge.offset_v
         self._rng = np.random.default_rng(s.seed)
-        self._noise = self._rng.standard_normal(_NOISE_BLOCK).tolist()
+        #: typed: compiled, the noise sample and the ADC arithmetic stay native floats
+        self._noise: list[float] = self._rng.standard_normal(_NOISE_BLOCK).tolist()
         self._noise_i = 0
         #: fault injection for the bridge: None, "open", "short" or "saturate"
         self.bridge_fault: str | None = None
