@@ -10,6 +10,7 @@ that the voltage does not jump (bumpless).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from enum import IntEnum
@@ -65,27 +66,50 @@ class LoopDesign:
 
 def design_loop(cfg: Config, loop: str) -> LoopDesign:
     """Design the arm ("arm") or finger ("finger") loop from the config."""
-    period = cfg.rig.period_s
     ctl = cfg.controller
     lg = ctl.arm if loop == "arm" else ctl.finger
     if loop == "arm":
         rho1, rho2 = cfg.model.arm.a_rad_per_v_s2, cfg.model.arm.b_per_s
     else:
         rho1, rho2 = cfg.model.finger.a_nm_per_v_s2, cfg.model.finger.b_per_s
+    return _design(
+        ctl.kind,
+        ctl.discretisation,
+        rho1,
+        rho2,
+        lg.poles_rad_s,
+        lg.antiwindup_poles_rad_s or 2.0 * lg.poles_rad_s,
+        ctl.pid.derivative_filter_ratio,
+        cfg.rig.period_s,
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _design(
+    kind: str,
+    discretisation: str,
+    rho1: float,
+    rho2: float,
+    poles_rad_s: float,
+    antiwindup_rad_s: float,
+    filter_ratio: float,
+    period_s: float,
+) -> LoopDesign:
+    # memoised (the design is immutable): numpy's polynomials cost ~0.6 ms a loop, and a
+    # batch of perturbed plants designs the same controllers trial after trial
     gains: GpiGains | PidGains
-    if ctl.kind == "gpi":
-        gains = gpi_gains(rho1, rho2, lg.poles_rad_s)
-        if ctl.discretisation == "pole_placement":
-            discrete = pole_placement(rho1, rho2, lg.poles_rad_s, period)
+    if kind == "gpi":
+        gains = gpi_gains(rho1, rho2, poles_rad_s)
+        if discretisation == "pole_placement":
+            discrete = pole_placement(rho1, rho2, poles_rad_s, period_s)
         else:
             num, lag = gains.continuous()
-            discrete = tustin(num, lag, period)
+            discrete = tustin(num, lag, period_s)
     else:
-        gains = pid_gains(rho1, rho2, lg.poles_rad_s, ctl.pid.derivative_filter_ratio)
+        gains = pid_gains(rho1, rho2, poles_rad_s, filter_ratio)
         num, lag = gains.continuous()
-        discrete = tustin(num, lag, period)
-    aw = lg.antiwindup_poles_rad_s or 2.0 * lg.poles_rad_s
-    return LoopDesign(gains, discrete, antiwindup_polynomial(aw, period))
+        discrete = tustin(num, lag, period_s)
+    return LoopDesign(gains, discrete, antiwindup_polynomial(antiwindup_rad_s, period_s))
 
 
 def coupling_v_per_nm(cfg: Config) -> float:
