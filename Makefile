@@ -107,8 +107,9 @@ stress-test: venv
 # real-time factors with each run's reference workload, the control thread's compute p50/p99
 # on the sim driver beside the same run's cyclictest, batch cycles per minute.  Last measured
 # (docs/control.md section 11, tests.bench.sim_rtf --runs 3 --batch 200 and
-# tests.bench.loop_latency --duration 60 on this busy 2-vCPU host): new/old 5.9-6.7x
-# (631-825x), compute p50 35 / p99 74 µs at FIFO 80 (cyclictest p99 34 µs), 719 cycles/min.
+# tests.bench.loop_latency --duration 60 on this busy 2-vCPU host): new/old 13.2-14.9x
+# (1812-1847x, 8a722e9), compute p50 35 / p99 74 µs at FIFO 80 (cyclictest p99 34 µs),
+# 3420 cycles/min (8a722e9).
 # `make bench BENCH_ARGS="--only sim_rtf --only loop_latency"` runs just those two.
 bench: venv
 	$(BIN)/python -m tests.bench.run_all $(BENCH_ARGS)
