@@ -106,10 +106,10 @@ stress-test: venv
 # figures of the run in one table (tests/bench/summary.py): gripd simulate's old and new
 # real-time factors with each run's reference workload, the control thread's compute p50/p99
 # on the sim driver beside the same run's cyclictest, batch cycles per minute.  Last measured
-# (docs/control.md section 11, tests.bench.sim_rtf --runs 3 --batch 200 and
-# tests.bench.loop_latency --duration 60 on this busy 2-vCPU host): new/old 13.2-14.9x
-# (1812-1847x, 8a722e9), compute p50 35 / p99 74 µs at FIFO 80 (cyclictest p99 34 µs),
-# 3420 cycles/min (8a722e9).
+# (docs/control.md section 11: `make bench BENCH_ARGS="--only sim_rtf --only loop_latency"`
+# at 040af07 on this 2-vCPU host, load ~1): new/old 13.2-13.5x (new 1857x, reference
+# 21-22 ms), compute p50 3 / p99 14 µs at FIFO 80 (26 µs without the rehearsal; cyclictest
+# p99 44 µs), 7052 cycles/min.
 # `make bench BENCH_ARGS="--only sim_rtf --only loop_latency"` runs just those two.
 bench: venv
 	$(BIN)/python -m tests.bench.run_all $(BENCH_ARGS)
