@@ -7,7 +7,9 @@ Start-up order matters:
 2. the I/O process is spawned (before the real-time set-up, so it inherits
    neither SCHED_FIFO nor the memory lock);
 3. real-time set-up of the control thread (each step reported, none fatal);
-4. the loop runs: sensors verified -> INACTIVE -> ``READY=1`` to systemd;
+4. the I/O side says it takes ticks (its recording and API started): the loop waits
+   for it, so the tick ring never holds rows nobody will take;
+5. the loop runs: sensors verified -> INACTIVE -> ``READY=1`` to systemd;
    ``WATCHDOG=1`` every ~100 ms from the loop's own progress, so a stuck
    loop stops the pings; ``STATUS=`` once a second.
 
@@ -53,7 +55,8 @@ from gripd.supervisor import Mode, Supervisor, SupervisorEvent
 #: how long the I/O process may go without progress at exit, draining the rings and
 #: closing the recording, before it is given up (s)
 IO_JOIN_S = 5.0
-#: how long the stop waits for an I/O worker that has not started taking ticks (s)
+#: how long the loop's start, and the stop, wait for an I/O worker that has not started
+#: taking ticks (s)
 IO_START_S = 30.0
 
 #: perf_counter stamps of the shutdown: "signal", "zero" (outputs zeroed), "closed"
@@ -78,20 +81,48 @@ class _IoHandle:
         self.mode = cfg.loop.io
         self.proc: subprocess.Popen[bytes] | None = None
         self.thread: threading.Thread | None = None
+        #: the start-up pipe (IoSpec.ready): the worker writes a byte on it once it takes
+        #: ticks, and its end closes when it exits (or gives up starting)
+        self._ready_r, ready_w = os.pipe2(os.O_CLOEXEC)
         if self.mode == "process":
             self.shared: SharedChannels | None = SharedChannels(layout)
             self.channels: Channels = self.shared.channels
-            spec = IoSpec(shm=self.shared.fd, layout=layout, wake=self.wake.r, **spec_kw)
-            self.proc = _start_io_process(spec)
+            spec = IoSpec(
+                shm=self.shared.fd, layout=layout, wake=self.wake.r, ready=ready_w, **spec_kw
+            )
+            try:
+                self.proc = _start_io_process(spec)
+            finally:
+                os.close(ready_w)  # the child's copy is the one that counts
         else:
             self.shared = None
             self.channels = Channels(memoryview(bytearray(layout.size)), layout, init=True)
-            spec = IoSpec(shm=None, layout=layout, wake=None, **spec_kw)
+            spec = IoSpec(shm=None, layout=layout, wake=None, ready=ready_w, **spec_kw)
             self.worker = IoWorker(spec, self.channels, self.wake.r)
             self.thread = threading.Thread(target=self.worker.run, name="gripd-io", daemon=True)
             self.thread.start()
         #: the supervisor's events into the event ring (a full ring: they wait, in order)
         self.events = EventWriter(self.channels, self.wake.poke)
+
+    def wait_ready(self, timeout_s: float, stopping: Callable[[], bool]) -> str | None:
+        """Until the worker takes ticks: None then; "io_died" when it exited first (or
+        gave up starting: the recording or the API could not start), "io_not_started"
+        after ``timeout_s``; None too as soon as ``stopping()`` (a signal: the loop then
+        runs no tick)."""
+        fd, self._ready_r = self._ready_r, -1
+        deadline = time.monotonic() + timeout_s
+        try:
+            while not stopping():
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return "io_not_started"
+                with contextlib.suppress(InterruptedError):
+                    readable, _, _ = select.select([fd], [], [], min(left, 0.05))
+                    if readable:
+                        return None if os.read(fd, 1) else "io_died"
+            return None
+        finally:
+            os.close(fd)
 
     def alive(self) -> bool:
         if self.proc is not None:
@@ -171,7 +202,8 @@ _IO_BOOT = (
 
 def _start_io_process(spec: IoSpec) -> subprocess.Popen[bytes]:
     """A fresh interpreter (no fork of this process and its state) that inherits the
-    shared mapping and the wake-up pipe's read end, at the same numbers.
+    shared mapping, the wake-up pipe's read end and the start-up pipe's write end, at
+    the same numbers.
 
     Not multiprocessing's ``spawn``: it starts a resource tracker, a third process
     with nothing to track here (the mapping has no name) that systemd would wait for
@@ -181,7 +213,7 @@ def _start_io_process(spec: IoSpec) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
         [sys.executable, "-c", _IO_BOOT, json.dumps(sys.path)],
         stdin=subprocess.PIPE,
-        pass_fds=(spec.shm, spec.wake),
+        pass_fds=(spec.shm, spec.wake, *(() if spec.ready is None else (spec.ready,))),
     )
     assert proc.stdin is not None
     # a few kB into an empty pipe: no wait; a child already dead is io_died later
@@ -239,6 +271,7 @@ def _renice(pid: int, nice: int) -> None:
 _IO_FAULTS = {
     "io_died": "the I/O process died",
     "io_stalled": "the I/O process stalled",
+    "io_not_started": f"the I/O process did not start taking ticks within {IO_START_S:g} s",
 }
 
 
@@ -371,6 +404,13 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
             # the stepped clock runs in plant time: --duration is that many ticks of it
             per_tick_s = cfg.rig.period_s if cfg.loop.clock == "stepped" else cfg.wall_period_s
             max_ticks = max(1, round(opts.duration_s / per_tick_s))
+        # the loop starts once the I/O side takes ticks: until then the ring would fill
+        # with rows nobody records (a busy host starved a starting I/O process at nice
+        # 10 past the ring's 16 s once, and the recording lost its first ticks)
+        sd.status("starting the I/O side")
+        not_started = io.wait_ready(IO_START_S, lambda: loop.stopping)
+        if not_started is not None:
+            loop.stop(not_started)
         sd.status("verifying sensors")
         loop.run(max_ticks=max_ticks)
         reason = loop.stop_reason or "duration reached"
@@ -378,7 +418,7 @@ def run_daemon(cfg: Config, opts: RunOptions) -> int:
         if reason in _IO_FAULTS:
             reason = _IO_FAULTS[reason]
             exit_code = 1
-        if sup.mode is Mode.UNCONFIGURED:
+        elif sup.mode is Mode.UNCONFIGURED and reason != "signal":
             exit_code = 1
             reason = "sensors never verified (no fresh, plausible readings)"
     finally:

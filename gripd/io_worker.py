@@ -88,6 +88,10 @@ class IoSpec:
     nice: int = 10
     #: how often the rings are looked at when nothing pokes the worker (loop.io_poll_s)
     poll_s: float = 0.01
+    #: the write end of the start-up pipe: a byte on it when the worker takes ticks from
+    #: now on (recording, black box and API started), then closed; the control loop
+    #: starts on it (gripd.daemon).  None: nobody waits
+    ready: int | None = None
 
 
 @dataclass
@@ -246,6 +250,7 @@ class IoWorker:
             self._start_blackbox()
             if spec.api and not self._start_api():
                 return
+            self._tell_ready()
             while not self._stop:
                 with contextlib.suppress(InterruptedError):
                     select.select([self.wake_fd], [], [], spec.poll_s)
@@ -258,6 +263,7 @@ class IoWorker:
                     break  # the control process is gone (pdeathsig normally ends us first)
             self._pump()
         finally:
+            self._close_ready()  # not started: the control side reads end of file
             # a black box still gathering (bounded: it is small and in memory), before the
             # recording so that gets its event; the recording: it is the data; then the
             # API; a plot last (and bounded)
@@ -284,6 +290,19 @@ class IoWorker:
             if spec.status_line:
                 sys.stdout.write("\n")
                 sys.stdout.flush()
+
+    def _tell_ready(self) -> None:
+        fd = self.spec.ready
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.write(fd, b"r")
+        self._close_ready()
+
+    def _close_ready(self) -> None:
+        fd, self.spec.ready = self.spec.ready, None
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     def _start_feed(self) -> bool:
         """The recording and the live Foxglove view (one feed); False when it cannot start."""

@@ -190,6 +190,12 @@ def wait_alive(d: Daemon, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
                 raise AssertionError(f"gripd {d.name} not alive within {timeout_s} s")
         finally:
             sub.undeclare()
+        # the token comes with the API, and the loop starts after it (once the I/O side
+        # takes ticks): its sensors are verified some ticks later (docs/api.md), and a
+        # test's first command is then not refused for it
+        while c.call(d.name, "status")["mode"] == "unconfigured":
+            if time.monotonic() > deadline or d.proc.poll() is not None:
+                raise AssertionError(f"gripd {d.name}: sensors not verified in {timeout_s} s")
     finally:
         c.close()
     if d.proc.poll() is not None:

@@ -288,20 +288,55 @@ if b"io_process_entry" in pathlib.Path("/proc/self/cmdline").read_bytes():
 """
 
 
-def test_an_io_process_still_starting_is_waited_for_and_keeps_every_tick(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """SIGTERM before the I/O process has taken a tick (still importing): the stop
-    waits for it beyond IO_JOIN_S, and the recording holds every tick the loop ran.
-    (It was given up after IO_JOIN_S: no recording at all.)"""
+def _hold_the_io_start(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """The I/O process of the gripd started next waits at its start until the returned
+    file exists."""
     site = tmp_path / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(_SLOW_START)
     go = tmp_path / "go"
     monkeypatch.setenv("PYTHONPATH", str(site))
     monkeypatch.setenv("GRIPD_TEST_GO", str(go))
-    with gripd_run(tmp_path) as d:
+    return go
+
+
+#: how long the test holds the I/O process's start: longer than the ring below holds
+HOLD_S = 5.0
+
+
+def test_the_loop_starts_once_the_io_process_takes_ticks_and_the_recording_has_them_all(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The I/O process held at its start, as on a host where its imports take that long:
+    the loop does not tick meanwhile (no READY=1), so a ring of 2048 ticks (4.1 s) held
+    past what it holds loses nothing, and the recording has every tick from tick 0.
+    (The loop used to start at once: a busy host starved a starting I/O process past
+    the ring's 16 s, and a recording lost its first 1775 ticks.)"""
+    go = _hold_the_io_start(tmp_path, monkeypatch)
+    # the ring must hold io_stall_s and 0.5 s more (config): a 1 s run cannot stall 3 s
+    sets = ("loop.ring_ticks=2048", "loop.io_stall_s=3")
+    with gripd_run(tmp_path, *sets, duration_s=1.0) as d:
+        d.wait_for("STATUS=starting the I/O side")
+        with pytest.raises(AssertionError, match="no 'READY=1'"):
+            d.wait_for("READY=1", timeout_s=HOLD_S)  # held: no tick, so no READY
+        go.touch()
         d.wait_for("READY=1")
+        rc, err, stats = d.finish()
+    assert rc == 0, err
+    rows = _rows(d.out)
+    assert rows["tick"][0] == 0 and np.all(np.diff(rows["tick"]) == 1)
+    assert len(rows) == stats["loop"]["ticks"] + 1  # + the shutdown tick
+
+
+def test_a_sigterm_while_the_io_process_is_starting_waits_for_it_and_exits_0(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SIGTERM before the I/O process has taken a tick (still importing): the loop runs
+    none, the stop waits for the I/O process beyond IO_JOIN_S, and the recording holds
+    the shutdown tick.  (It was given up after IO_JOIN_S: no recording at all.)"""
+    go = _hold_the_io_start(tmp_path, monkeypatch)
+    with gripd_run(tmp_path) as d:
+        d.wait_for("STATUS=starting the I/O side")
         pidfd = os.pidfd_open(d.proc.pid)
         try:
             d.signal(signal.SIGTERM)
@@ -311,8 +346,8 @@ def test_an_io_process_still_starting_is_waited_for_and_keeps_every_tick(
         finally:
             os.close(pidfd)
         rc, err, stats = d.finish(timeout_s=IO_START_S)
-    assert rc == 0, err
+    assert rc == 0, err  # a stop before the start: not a failure
     assert stats["io_closed_cleanly"] is True
+    assert stats["loop"]["ticks"] == 0
     rows = _rows(d.out)
-    assert len(rows) == stats["loop"]["ticks"] + 1  # + the shutdown tick
-    assert rows[-1]["mode"] == Mode.SHUTDOWN
+    assert len(rows) == 1 and rows[-1]["mode"] == Mode.SHUTDOWN
