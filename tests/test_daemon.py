@@ -278,12 +278,16 @@ def test_the_io_process_is_niced_only_where_it_can_share_a_cpu_with_the_control_
 
 
 #: put on PYTHONPATH: gripd's I/O process (and only it) waits at its start until the
-#: file GRIPD_TEST_GO names exists, as on a host where its imports take that long
+#: file GRIPD_TEST_GO names exists, as on a host where its imports take that long; or
+#: until its gripd is gone (a test that failed before it made the file: no orphan)
 _SLOW_START = """
-import os, pathlib, time
+import os, pathlib, sys, time
 if b"io_process_entry" in pathlib.Path("/proc/self/cmdline").read_bytes():
     go = pathlib.Path(os.environ["GRIPD_TEST_GO"])
+    parent = os.getppid()
     while not go.exists():
+        if os.getppid() != parent:
+            sys.exit(1)
         time.sleep(0.01)
 """
 
