@@ -62,6 +62,13 @@ _OVERRUN = int(Flags.OVERRUN)  # on the stepped clock: the wait for TICK_DONE ti
 #: a stalled VM does not trip it, but a gripd stalled on its own for that long before the
 #: kill would: the arm drives 0.2 s of plant time after the start, a short exposure)
 KILL_WATCHDOG_S = 5.0
+#: gripd's --duration (plant time) in the kill scenarios, far beyond the kill (ticks
+#: 22-30 normally): the kill follows the sniffer's sight of a driving frame, and a test
+#: process stalled in the VM (~150 s once, a fresh clone's idle run: two lanes' sniffers at
+#: once) read that frame from its socket only after a 60 s run had ended, so the kill came
+#: after gripd's end and the scenario failed ("gripd kept driving"); the run now outlasts
+#: such a stall, and the action stops gripd (or kills it) as before
+KILL_RUN_S = 900.0
 #: SYNCs without ESTOP the reset scenario waits for after `gripctl reset` answered, before
 #: it stops gripd: ticks of INACTIVE with the reopened link's readings
 AFTER_RESET_SYNCS = 20
@@ -278,7 +285,7 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario(
         "kill_emulator",
         1,
-        60.0,
+        KILL_RUN_S,
         sets=SHORT_CYCLE,
         gripd_sets=("loop.step_timeout_s=0.5",),
         action=_kill_emulator_when_commanding,
@@ -286,7 +293,7 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario(
         "kill_gripd",
         1,
-        60.0,
+        KILL_RUN_S,
         sets=SHORT_CYCLE,
         emu_args=("--set", f"emulator.wall_watchdog_s={KILL_WATCHDOG_S}"),
         action=_kill_gripd_when_driving,
