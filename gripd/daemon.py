@@ -189,6 +189,9 @@ class _IoHandle:
         if self.shared is not None:
             self.shared.close()
         self.wake.close()
+        if self._ready_r >= 0:  # the loop never waited for the start (it failed before)
+            os.close(self._ready_r)
+            self._ready_r = -1
         return done
 
 
@@ -209,11 +212,11 @@ def _start_io_process(spec: IoSpec) -> subprocess.Popen[bytes]:
     with nothing to track here (the mapping has no name) that systemd would wait for
     at every stop (its exit came 10-70 ms after gripd's).
     """
-    assert spec.shm is not None and spec.wake is not None
+    assert spec.shm is not None and spec.wake is not None and spec.ready is not None
     proc = subprocess.Popen(
         [sys.executable, "-c", _IO_BOOT, json.dumps(sys.path)],
         stdin=subprocess.PIPE,
-        pass_fds=(spec.shm, spec.wake, *(() if spec.ready is None else (spec.ready,))),
+        pass_fds=(spec.shm, spec.wake, spec.ready),
     )
     assert proc.stdin is not None
     # a few kB into an empty pipe: no wait; a child already dead is io_died later
